@@ -1,0 +1,299 @@
+"""The Gymnasium environment shared by every memory task: physics, control, rendering, annotations.
+
+An env is physics plus a `Task` object (dm_control style): the task builds its props into the scene,
+randomises an episode, runs its scripted scene events, and says when it succeeded or failed. The env
+owns the gripper control, the cameras and the privileged annotations.
+
+Control runs at 10 Hz: one `step` applies a delta-xyz + gripper action, then 50 physics steps of 2 ms.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from halo_policy.envs import scene as sc
+
+CAMERAS = ("agentview", "wrist")
+CONTROL_HZ = 10
+SUBSTEPS = 50  # 50 x 2 ms = one 10 Hz control step
+MAX_DELTA = 0.02  # metres of setpoint motion per unit action per step
+SETPOINT_LEAD = 0.04  # the setpoint never runs further than this ahead of the hand
+PROPRIO_DIM = 8  # hand xyz, hand velocity xyz, finger gap, gripper command
+ACTION_DIM = 4  # dx, dy, dz in [-1, 1] (x 2 cm), gripper in [-1 open, +1 closed]
+
+
+@dataclass
+class Event:
+    name: str
+    step: int
+
+
+class Task(ABC):
+    """One memory task. Subclasses set `name`, `memory_type`, and implement the hooks."""
+
+    name: str = ""
+    memory_type: str = ""
+
+    def __init__(self, config):
+        self.config = config
+        self.rng = np.random.default_rng(0)
+        self.env: HaloEnv | None = None  # set by the env
+        self.events: list[Event] = []
+        self.hidden: dict[str, Any] = {}
+        self.failed = False  # a final wrong decision: the episode is over and lost
+
+    # --- building ------------------------------------------------------------------------------
+    @abstractmethod
+    def build(self, scene: sc.Scene) -> None:
+        """Add props to the scene; called once per env."""
+
+    def annotated_objects(self) -> list[str]:
+        """Body names whose positions, boxes and visibility are annotated every frame."""
+        return []
+
+    # --- episode hooks -------------------------------------------------------------------------
+    @abstractmethod
+    def initialize_episode(self, rng: np.random.Generator) -> None:
+        """Randomise the layout and the hidden variable; set qpos/rgba through `self.env`."""
+
+    @abstractmethod
+    def instruction(self) -> str: ...
+
+    def before_step(self, step: int) -> None:
+        """Scripted scene events (covers lowering, a partner moving) before the physics of `step`."""
+
+    def after_step(self, step: int) -> None:
+        """Detect task events after the physics of `step` (a button press, an object released)."""
+
+    @abstractmethod
+    def success(self) -> bool: ...
+
+    @abstractmethod
+    def cue_visible(self, pixels: dict[str, np.ndarray]) -> bool:
+        """Whether the remembered information is visible now; `pixels[body]` = count per camera."""
+
+    @abstractmethod
+    def make_expert(self, rng: np.random.Generator, reactive: bool):
+        """The scripted expert; `reactive=True` guesses the hidden variable from its prior."""
+
+    @abstractmethod
+    def guess_hidden(self, rng: np.random.Generator) -> dict[str, Any]:
+        """A draw of the hidden variable from its prior: what a policy without memory can do."""
+
+    def decision_correct(self) -> bool | None:
+        """Whether the memory decision was right, or None while it has not been taken."""
+        return None
+
+    # --- helpers for subclasses ----------------------------------------------------------------
+    def event(self, name: str) -> None:
+        self.events.append(Event(name, self.env.step_count))
+
+    def has_event(self, name: str) -> bool:
+        return any(e.name == name for e in self.events)
+
+    def event_step(self, name: str) -> int | None:
+        return next((e.step for e in self.events if e.name == name), None)
+
+
+class HaloEnv(gym.Env):
+    """A tabletop memory task. Observations: RGB per camera (uint8 HxWx3) and proprioception."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(self, task: Task, image_size: int = 64, render_every: int = 1, max_steps: int = 500,
+                 render_mode: str | None = "rgb_array"):
+        if image_size not in (64, 96):
+            raise ValueError(f"image_size must be 64 or 96, got {image_size}")
+        if render_every < 1:
+            raise ValueError(f"render_every must be >= 1, got {render_every}")
+        self.task = task
+        task.env = self
+        self.image_size = image_size
+        self.render_every = render_every
+        self.max_steps = max_steps
+        self.render_mode = render_mode
+
+        scene = sc.Scene(image_size=image_size)
+        task.build(scene)
+        self.model = mujoco.MjModel.from_xml_string(scene.to_xml())
+        self.data = mujoco.MjData(self.model)
+        self._renderer: mujoco.Renderer | None = None
+        self._index_model()
+
+        s = image_size
+        self.observation_space = gym.spaces.Dict(
+            {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in CAMERAS}
+            | {"proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)}
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.step_count = 0
+        self._frames: dict[str, np.ndarray] = {}
+
+    # --- model indices -------------------------------------------------------------------------
+    def _index_model(self) -> None:
+        m = self.model
+        self.hand_body = m.body("hand").id
+        self.hand_qadr = [m.joint(f"hand_{a}").qposadr[0] for a in "xyz"]
+        self.hand_dadr = [m.joint(f"hand_{a}").dofadr[0] for a in "xyz"]
+        self.hand_act = [m.actuator(f"hand_{a}").id for a in "xyz"]
+        self.finger_qadr = [m.joint(f"hand_finger_{s}").qposadr[0] for s in ("left", "right")]
+        self.finger_act = [m.actuator(f"hand_finger_{s}").id for s in ("left", "right")]
+        self.hand_home = m.body("hand_mount").pos.copy()
+        names = self.task.annotated_objects()
+        self.object_names = list(names)
+        self.object_bodies = [m.body(n).id for n in names]
+        # geom -> annotated-object index (-1 elsewhere), for the segmentation masks
+        body_to_obj = {b: i for i, b in enumerate(self.object_bodies)}
+        self._geom_obj = np.array([body_to_obj.get(int(m.geom_bodyid[g]), -1) for g in range(m.ngeom)] + [-1])
+
+    # --- state access used by tasks and experts ------------------------------------------------
+    def body_pos(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def hand_pos(self) -> np.ndarray:
+        return self.data.xpos[self.hand_body].copy()
+
+    def finger_gap(self) -> float:
+        """Distance between the two fingers' inner faces travel (0 closed, 0.09 fully open)."""
+        return float(-self.data.qpos[self.finger_qadr[0]] - self.data.qpos[self.finger_qadr[1]])
+
+    def set_free_body(self, name: str, pos, quat=(1, 0, 0, 0)) -> None:
+        j = self.model.body(name).jntadr[0]
+        a = self.model.jnt_qposadr[j]
+        self.data.qpos[a:a + 3] = pos
+        self.data.qpos[a + 3:a + 7] = quat
+        self.data.qvel[self.model.jnt_dofadr[j]:self.model.jnt_dofadr[j] + 6] = 0
+
+    def set_rgba(self, geom_prefix: str, rgba) -> None:
+        for g in range(self.model.ngeom):
+            name = self.model.geom(g).name
+            if name == geom_prefix or name.startswith(geom_prefix + "_"):
+                self.model.geom_rgba[g] = rgba
+
+    # --- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.step_count = 0
+        self.task.events = []
+        self.task.failed = False
+        self.grip_cmd = -1.0
+        for q in self.finger_qadr:
+            self.data.qpos[q] = -sc.FINGER_OPEN
+        self.data.ctrl[self.finger_act] = -sc.FINGER_OPEN
+        self.setpoint = self.hand_home.copy()
+        self.task.rng = self.np_random
+        self.task.initialize_episode(self.np_random)
+        mujoco.mj_forward(self.model, self.data)
+        # settle props onto the table before the first observation
+        for _ in range(100):
+            self._apply_setpoint()
+            mujoco.mj_step(self.model, self.data)
+        self._render_all()
+        return self._observation(), self._info()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action}")
+        action = np.clip(action, -1.0, 1.0)
+        self.task.before_step(self.step_count)
+        hand = self.hand_pos()
+        target = self.setpoint + action[:3] * MAX_DELTA
+        target = np.clip(target, hand - SETPOINT_LEAD, hand + SETPOINT_LEAD)
+        self.setpoint = np.clip(target, sc.WORKSPACE_LOW, sc.WORKSPACE_HIGH)
+        self.grip_cmd = float(action[3])
+        for _ in range(SUBSTEPS):
+            self._apply_setpoint()
+            mujoco.mj_step(self.model, self.data)
+        self.step_count += 1
+        self.task.after_step(self.step_count)
+        if self.step_count % self.render_every == 0:
+            self._render_all()
+        success = self.task.success()
+        terminated = bool(success or self.task.failed)
+        truncated = bool(not terminated and self.step_count >= self.max_steps)
+        return self._observation(), float(success), terminated, truncated, self._info()
+
+    def _apply_setpoint(self) -> None:
+        self.data.ctrl[self.hand_act] = self.setpoint - self.hand_home
+        self.data.ctrl[self.finger_act] = -sc.FINGER_OPEN * (1.0 - self.grip_cmd) / 2.0
+
+    def proprio(self) -> np.ndarray:
+        vel = self.data.qvel[self.hand_dadr]
+        return np.concatenate([self.hand_pos(), vel, [self.finger_gap(), self.grip_cmd]]).astype(np.float32)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        return {**{cam: self._frames[cam] for cam in CAMERAS}, "proprio": self.proprio()}
+
+    def _info(self) -> dict[str, Any]:
+        return {"instruction": self.task.instruction(), "success": self.task.success(),
+                "failed": self.task.failed, "decision_correct": self.task.decision_correct()}
+
+    def render(self):
+        return np.concatenate([self._frames[c] for c in CAMERAS], axis=1)
+
+    # --- rendering -----------------------------------------------------------------------------
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            self._scene_option = mujoco.MjvOption()
+        return self._renderer
+
+    def _update_scene(self, cam: str) -> None:
+        r = self.renderer
+        r.update_scene(self.data, camera=cam, scene_option=self._scene_option)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    def _render_all(self) -> None:
+        for cam in CAMERAS:
+            self._update_scene(cam)
+            self._frames[cam] = self.renderer.render().copy()
+
+    def segmentation(self) -> np.ndarray:
+        """Annotated-object index per pixel for each camera, (C, H, W) int, -1 for anything else."""
+        r = self.renderer
+        r.enable_segmentation_rendering()
+        try:
+            masks = []
+            for cam in CAMERAS:
+                self._update_scene(cam)
+                seg = r.render()
+                geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+                masks.append(self._geom_obj[geom])
+        finally:
+            r.disable_segmentation_rendering()
+        return np.stack(masks)
+
+    def frame_annotations(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(boxes (C, O, 4), pixel counts (C, O), cue visible) for the current state."""
+        seg = self.segmentation()
+        C, O = len(CAMERAS), len(self.object_names)
+        boxes = np.full((C, O, 4), -1, np.int16)
+        pixels = np.zeros((C, O), np.int32)
+        for c in range(C):
+            for o in range(O):
+                ys, xs = np.nonzero(seg[c] == o)
+                pixels[c, o] = xs.size
+                if xs.size:
+                    boxes[c, o] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        counts = {n: pixels[:, i] for i, n in enumerate(self.object_names)}
+        return boxes, pixels, bool(self.task.cue_visible(counts))
+
+    def object_positions(self) -> np.ndarray:
+        return self.data.xpos[self.object_bodies].astype(np.float32).reshape(len(self.object_bodies), 3)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,20 @@
+"""Small pieces shared by the task definitions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+# distinct from the target red, the goal green and the table
+DISTRACTOR_COLOURS = [(0.15, 0.35, 0.85, 1), (0.9, 0.75, 0.1, 1), (0.6, 0.2, 0.7, 1), (0.1, 0.7, 0.7, 1),
+                      (0.95, 0.5, 0.1, 1), (0.95, 0.95, 0.95, 1)]
+
+
+def check_positive(config, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if not value > 0:
+            raise ValueError(f"{type(config).__name__}.{name} must be positive, got {value!r}")
+
+
+def in_disc(pos, centre, radius: float) -> bool:
+    return float(np.hypot(pos[0] - centre[0], pos[1] - centre[1])) < radius
