@@ -108,6 +108,8 @@ class HaloEnv(gym.Env):
 
     def __init__(self, task: Task, image_size: int = 64, render_every: int = 1, max_steps: int = 500,
                  render_mode: str | None = "rgb_array"):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if image_size not in (64, 96):
             raise ValueError(f"image_size must be 64 or 96, got {image_size}")
         if render_every < 1:
@@ -129,7 +131,7 @@ class HaloEnv(gym.Env):
         s = image_size
         self.observation_space = gym.spaces.Dict(
             {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in CAMERAS}
-            | {"proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)}
+            | {"proprio": gym.spaces.Box(-10.0, 10.0, (PROPRIO_DIM,), np.float32)}  # metres, m/s
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.step_count = 0
@@ -192,9 +194,8 @@ class HaloEnv(gym.Env):
         self.task.initialize_episode(self.np_random)
         mujoco.mj_forward(self.model, self.data)
         # settle props onto the table before the first observation
-        for _ in range(100):
-            self._apply_setpoint()
-            mujoco.mj_step(self.model, self.data)
+        self._apply_setpoint()
+        mujoco.mj_step(self.model, self.data, nstep=100)
         self._render_all()
         return self._observation(), self._info()
 
@@ -211,9 +212,8 @@ class HaloEnv(gym.Env):
         target = np.clip(target, hand - SETPOINT_LEAD, hand + SETPOINT_LEAD)
         self.setpoint = np.clip(target, sc.WORKSPACE_LOW, sc.WORKSPACE_HIGH)
         self.grip_cmd = float(action[3])
-        for _ in range(SUBSTEPS):
-            self._apply_setpoint()
-            mujoco.mj_step(self.model, self.data)
+        self._apply_setpoint()  # targets are constant within a control step
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         self.step_count += 1
         self.task.after_step(self.step_count)
         if self.step_count % self.render_every == 0:

@@ -72,13 +72,15 @@ def resolve_config(env_id: str, preset: str = "quick", **overrides):
     return dataclasses.replace(config, **overrides)  # __post_init__ validates values
 
 
-def make_env(env_id: str, preset: str = "quick", image_size: int = 64, render_every: int = 1, **overrides):
+def make_env(env_id: str, preset: str = "quick", image_size: int = 64, render_every: int = 1,
+             render_mode: str | None = "rgb_array", **overrides):
     from halo_policy.envs.base import HaloEnv
 
     spec = get_spec(env_id)
     config = resolve_config(env_id, preset, **overrides)
     task = spec.task_cls(config)
-    return HaloEnv(task, image_size=image_size, render_every=render_every, max_steps=config.max_steps)
+    return HaloEnv(task, image_size=image_size, render_every=render_every, max_steps=config.max_steps,
+                   render_mode=render_mode)
 
 
 def register_with_gymnasium() -> None:

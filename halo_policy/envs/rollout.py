@@ -75,3 +75,16 @@ def _record(env, env_id, seed, preset, reactive, frame_every) -> Episode:
         meta={"decision_cue_visible": decision_cue, "decision_correct": task.decision_correct(), "failed": bool(task.failed),
               "frame_every": frame_every, "image_size": env.image_size, "belief": expert.belief},
     )
+
+
+def run_expert(env, seed: int, reactive: bool = False) -> dict:
+    """Roll the expert out without recording anything; for measuring success rates cheaply."""
+    env.reset(seed=seed)
+    expert = env.task.make_expert(np.random.default_rng([seed, 1]), reactive=reactive)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(expert.act())
+        steps += 1
+        done = terminated or truncated or expert.done
+    return {"success": bool(env.task.success()), "decision_correct": env.task.decision_correct(),
+            "steps": steps}

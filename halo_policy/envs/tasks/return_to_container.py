@@ -1,0 +1,156 @@
+"""ReturnToContainer: put the block in the sink, then back on the plate it was taken from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from halo_policy.envs import scene as sc
+from halo_policy.envs.base import Task
+from halo_policy.envs.experts import ScriptedExpert
+from halo_policy.envs.registry import register_task
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, in_disc
+
+BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
+PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
+PLATE_RADIUS, PLATE_H, PLATE_Y = 0.05, 0.004, -0.07
+SLOT_JITTER = (0.015, 0.02)  # x, y jitter of each plate around its slot
+SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.07, 0.03
+SINK_FLOOR_Z = 0.004
+CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
+REST_Z, LIFTED_Z, REST_SPEED, OPEN_GAP = 0.035, 0.07, 0.03, 0.06
+
+
+@dataclass(frozen=True)
+class ReturnToContainerConfig:
+    num_plates: int = 3  # K plates the block may come from
+    hold_steps: tuple[int, int] = (3, 8)  # robot still at the start, drawn per episode
+    delay_steps: tuple[int, int] = (20, 40)  # wandering while the block sits in the sink
+    max_steps: int = 260
+
+    def __post_init__(self):
+        check_positive(self, "num_plates", "max_steps")
+        if not 2 <= self.num_plates <= 4:
+            raise ValueError(f"num_plates must be between 2 and 4, got {self.num_plates}")
+        for name in ("hold_steps", "delay_steps"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be an increasing (low, high) pair, got {getattr(self, name)}")
+
+
+QUICK = ReturnToContainerConfig()
+# paper: ~512 steps, i.e. ~64 memory strides
+PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(300, 360), max_steps=700)
+
+
+@register_task("ReturnToContainer-v0", ReturnToContainerConfig, {"quick": QUICK, "paper": PAPER})
+class ReturnToContainer(Task):
+    """Relational memory: the block visits the sink and must go back to the plate it came from."""
+
+    name = "ReturnToContainer-v0"
+    memory_type = "relational"
+
+    def build(self, scene: sc.Scene) -> None:
+        K = self.config.num_plates
+        self.slot_x = np.linspace(-0.17, 0.17, K) if K <= 3 else np.linspace(-0.24, 0.24, K)
+        for i, x in enumerate(self.slot_x):
+            scene.add_pad(f"plate{i}", (x, PLATE_Y, 0), PLATE_RADIUS, PLATE_COLOURS[i], height=PLATE_H)
+        scene.add_bin("sink", (*SINK_XY, 0), SINK_HALF, SINK_WALL_H, (0.7, 0.72, 0.75, 1))
+        scene.add_cube("block", (0, PLATE_Y, PLATE_H + sc.CUBE_HALF), BLOCK_RGBA)
+
+    def annotated_objects(self) -> list[str]:
+        return ["block"] + [f"plate{i}" for i in range(self.config.num_plates)] + ["sink"]
+
+    def initialize_episode(self, rng: np.random.Generator) -> None:
+        env, K = self.env, self.config.num_plates
+        slots = rng.permutation(K)  # plate i stands at slot slots[i]
+        colours = rng.choice(len(PLATE_COLOURS), size=K, replace=False)
+        self.plate_xy = np.zeros((K, 2))
+        for i in range(K):
+            xy = (self.slot_x[slots[i]], PLATE_Y) + rng.uniform(-1, 1, 2) * SLOT_JITTER
+            self.plate_xy[i] = xy
+            env.model.body_pos[env.model.body(f"plate{i}").id] = (*xy, 0)
+            env.set_rgba(f"plate{i}", PLATE_COLOURS[colours[i]])
+        self.sink_xy = np.asarray(SINK_XY) + rng.uniform(-1, 1, 2) * (0.05, 0.015)
+        env.model.body_pos[env.model.body("sink").id] = (*self.sink_xy, 0)
+        source = int(rng.integers(K))
+        self.hidden = {"source_plate": source, "num_plates": K}
+        start = self.plate_xy[source] + rng.uniform(-0.012, 0.012, 2)
+        yaw = rng.uniform(-0.3, 0.3)
+        env.set_free_body("block", (*start, PLATE_H + sc.CUBE_HALF), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
+        self.phase = 0  # 0 on its plate, 1 carried, 2 in the sink, 3 carried back, 4 placed
+        self.placed: int | None = None
+
+    def instruction(self) -> str:
+        return "put the block in the sink, then put it back on the plate it came from"
+
+    # --- state of the block ----------------------------------------------------------------------
+    def _resting(self) -> bool:
+        env = self.env
+        j = env.model.body("block").jntadr[0]
+        d = env.model.jnt_dofadr[j]
+        speed = float(np.linalg.norm(env.data.qvel[d:d + 3]))
+        return speed < REST_SPEED and env.finger_gap() > OPEN_GAP
+
+    def _plate_under(self, pos) -> int | None:
+        if pos[2] > REST_Z:
+            return None
+        return next((i for i, xy in enumerate(self.plate_xy) if in_disc(pos, xy, PLATE_RADIUS)), None)
+
+    def _in_sink(self, pos) -> bool:
+        return bool(np.all(np.abs(pos[:2] - self.sink_xy) < SINK_HALF) and pos[2] < REST_Z + SINK_FLOOR_Z)
+
+    def after_step(self, step: int) -> None:
+        pos = self.env.body_pos("block")
+        if self.phase in (0, 2) and pos[2] > LIFTED_Z:
+            self.event("picked_from_plate" if self.phase == 0 else "picked_from_sink")
+            self.phase += 1
+        elif self.phase == 1 and self._in_sink(pos) and self._resting():
+            self.event("placed_in_sink")
+            self.phase = 2
+        elif self.phase == 3 and self._resting():
+            plate = self._plate_under(pos)
+            if plate is not None:
+                self.placed = plate
+                self.phase = 4
+                self.event(f"placed_on_plate{plate}")
+                if plate != self.hidden["source_plate"]:
+                    self.failed = True
+
+    def success(self) -> bool:
+        if self.placed != self.hidden["source_plate"]:
+            return False
+        pos = self.env.body_pos("block")
+        return self._plate_under(pos) == self.placed and self.env.finger_gap() > OPEN_GAP
+
+    def decision_correct(self) -> bool | None:
+        return None if self.placed is None else self.placed == self.hidden["source_plate"]
+
+    def cue_visible(self, pixels) -> bool:
+        # which plate it came from: seen only while the block sits on that plate, in view
+        on_source = self._plate_under(self.env.body_pos("block")) == self.hidden["source_plate"]
+        return bool(on_source and pixels["block"].sum() > 0)
+
+    def guess_hidden(self, rng: np.random.Generator) -> dict:
+        K = self.config.num_plates
+        return {"source_plate": int(rng.integers(K)), "num_plates": K}
+
+    def make_expert(self, rng, reactive: bool = False):
+        return ReturnToContainerExpert(self.env, rng, reactive)
+
+
+class ReturnToContainerExpert(ScriptedExpert):
+    def script(self):
+        task, c = self.task, self.task.config
+        yield from self.hold(self.rng.integers(c.hold_steps[0], c.hold_steps[1] + 1))
+        yield from self.grasp_body("block", lift_z=CARRY_Z)
+        drop = task.sink_xy + self.rng.uniform(-0.015, 0.015, 2)
+        yield from self.release_at((*drop, SINK_FLOOR_Z + sc.CUBE_HALF + 0.005), lift_z=CARRY_Z)
+        yield from self.wander(self.rng.integers(c.delay_steps[0], c.delay_steps[1] + 1))
+        yield from self.grasp_body("block", lift_z=CARRY_Z)
+        self.mark_decision()
+        plate = self.belief["source_plate"]
+        goal = task.plate_xy[plate] + self.rng.uniform(-0.012, 0.012, 2)
+        yield from self.release_at((*goal, PLATE_H + sc.CUBE_HALF + 0.004), lift_z=CARRY_Z)
+        yield from self.hold(3)

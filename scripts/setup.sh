@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Set up a fresh machine for halo-policy: Debian GL libraries for offscreen MuJoCo, a venv,
+# torch 2.13.0 first (the CPU wheel; anything else pulls a multi-GB CUDA build), then the package.
+# Idempotent: rerunning it on a set-up machine takes seconds.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=0
+for lib in libEGL.so.1 libEGL_mesa.so.0; do
+  ldconfig -p | grep -q "$lib" || need_apt=1
+done
+[ -e /usr/lib/x86_64-linux-gnu/dri/swrast_dri.so ] || [ -e /usr/lib/aarch64-linux-gnu/dri/swrast_dri.so ] || need_apt=1
+if [ "$need_apt" = 1 ]; then
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+fi
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null || PY=python3
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q torch==2.13.0
+.venv/bin/python -m pip install -q -e ".[test]"
+echo "halo-policy is set up in $(pwd)/.venv"

@@ -1,0 +1,106 @@
+"""Behaviour every memory task must show, checked for each registered task on the quick preset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import halo_policy.envs  # noqa: F401  (registers the tasks)
+from halo_policy.envs import make_env, resolve_config, task_ids
+from halo_policy.envs.rollout import record_expert_episode, run_expert
+
+TASKS = task_ids()
+N_SEEDS = 12  # seeds for success rates: small, deterministic, enough to tell 95% from chance
+SEED0 = 1000  # disjoint from the seeds other tests use
+
+
+def test_all_five_tasks_registered():
+    assert sorted(TASKS) == sorted(
+        ["RetrieveObject-v0", "ReturnToContainer-v0", "StoreNObjects-v0", "HeatStove-v0", "CollabStore-v0"])
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    """Two recorded expert episodes per task on the same seed, shared by the checks below."""
+    return {t: (record_expert_episode(t, SEED0), record_expert_episode(t, SEED0)) for t in TASKS}
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_gymnasium_env_checker(task):
+    import gymnasium as gym
+
+    env = gym.make(task)
+    check_env(env.unwrapped, skip_render_check=False)
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_same_seed_same_episode(task, episodes):
+    a, b = episodes[task]
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.proprio, b.proprio)
+    for cam in a.cameras:
+        np.testing.assert_array_equal(a.frames[cam], b.frames[cam])
+    assert a.events == b.events and a.hidden == b.hidden
+    c = record_expert_episode(task, SEED0 + 1)
+    assert c.num_steps != a.num_steps or not np.array_equal(c.actions, a.actions[: c.num_steps])
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_frames_are_not_blank_and_cameras_differ(task, episodes):
+    ep = episodes[task][0]
+    front, wrist = ep.frames["agentview"], ep.frames["wrist"]
+    assert front.shape == wrist.shape and front.shape[1:] == (64, 64, 3)
+    for frames in (front, wrist):
+        assert frames.std(axis=(1, 2, 3)).min() > 5.0, "a frame is (nearly) uniform"
+    assert np.abs(front.astype(int) - wrist.astype(int)).mean() > 10.0
+    ep.validate()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_cue_shown_then_hidden_at_the_decision(task):
+    for seed in range(SEED0, SEED0 + 4):
+        ep = record_expert_episode(task, seed)
+        assert ep.decision_step > 0, "the expert never took its memory decision"
+        assert ep.meta["decision_cue_visible"] is False, f"seed {seed}: cue visible at the decision step"
+        before = ep.frame_steps < ep.decision_step
+        assert ep.cue_visible[before].any(), f"seed {seed}: the cue was never shown before the decision"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_and_guessing_does_not(task):
+    env = make_env(task, "quick", render_every=10**9)  # no rendering: success rates only
+    expert = [run_expert(env, s)["success"] for s in range(SEED0, SEED0 + N_SEEDS)]
+    guess = [run_expert(env, s, reactive=True) for s in range(SEED0, SEED0 + N_SEEDS)]
+    env.close()
+    expert_rate = np.mean(expert)
+    guess_rate = np.mean([g["success"] for g in guess])
+    print(f"{task}: expert {expert_rate:.2f}, guessing {guess_rate:.2f}")
+    assert expert_rate >= 11 / 12
+    assert guess_rate <= 0.75 and guess_rate <= expert_rate - 0.25
+    # a wrong guess must be wrong on the decision, not a manipulation accident
+    decided = [g["decision_correct"] for g in guess if g["decision_correct"] is not None]
+    assert decided and np.mean(decided) < 0.8
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_bad_options_name_the_field(task):
+    with pytest.raises(ValueError, match="max_steps"):
+        resolve_config(task, "quick", max_steps=0)
+    with pytest.raises(ValueError, match="no_such_option"):
+        resolve_config(task, "quick", no_such_option=1)
+    with pytest.raises(ValueError, match="preset"):
+        resolve_config(task, "huge")
+
+
+def test_unknown_task_lists_known_ones():
+    with pytest.raises(ValueError, match="RetrieveObject-v0"):
+        make_env("NoSuchTask-v0")
+
+
+def test_retrieve_object_k_is_configurable():
+    env = make_env("RetrieveObject-v0", num_slots=3, render_every=10**9)
+    outcomes = [run_expert(env, s)["success"] for s in range(3)]
+    assert sum(outcomes) >= 2
+    assert env.task.hidden["num_slots"] == 3
