@@ -77,7 +77,9 @@ def _record_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     store = DatasetStore(spec.out)
     path = store.write_episode(index, ep)
     if spec.video:
-        write_episode_video(ep, spec.out / "videos" / episode_filename(index).replace(".h5", ".mp4"))
+        # frames are every `frame_every` control steps: this fps plays the episode in real time
+        write_episode_video(ep, spec.out / "videos" / episode_filename(index).replace(".h5", ".mp4"),
+                            fps=10 / spec.frame_every)
     return {"index": index, "success": ep.success, "steps": ep.num_steps, "path": str(path),
             "decision_correct": ep.meta.get("decision_correct")}
 
@@ -91,9 +93,7 @@ def _guess_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
 
 
 def _init_worker() -> None:
-    import torch  # noqa: F401  (one thread per worker: two made each worker 4x slower here)
-
-    torch.set_num_threads(1)
+    # one thread per worker process: with two, each worker ran 4x slower on these machines
     os.environ["OMP_NUM_THREADS"] = "1"
 
 

@@ -64,7 +64,7 @@ def iter_video_frames(
 def write_episode_video(
     source: Episode | EpisodeReader,
     path: str | os.PathLike[str],
-    fps: int = 10,
+    fps: float = 10,
     cameras: Sequence[str] | None = None,
 ) -> Path:
     """Write an H.264 (yuv420p) MP4 of the episode's frames to ``path`` atomically; return the path."""

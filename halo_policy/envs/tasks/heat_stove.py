@@ -1,1 +1,156 @@
-"""Placeholder: being written."""
+"""HeatStove: turn the stove on, heat for T minutes, turn it off; when it went on must be remembered."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from halo_policy.envs import scene as sc
+from halo_policy.envs.base import MAX_DELTA, Task
+from halo_policy.envs.experts import CLOSED, ScriptedExpert
+from halo_policy.envs.registry import register_task
+from halo_policy.envs.tasks.common import check_positive
+
+OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
+BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
+BURNER_RADIUS = 0.07
+PRESSED_Q, RELEASED_Q = -0.008, -0.004  # button joint: a press below, released again above (hysteresis)
+CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
+HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
+PUSH_LEAD = 3  # control steps from starting the push to the press registering (measured)
+
+
+@dataclass(frozen=True)
+class HeatStoveConfig:
+    durations: tuple[int, ...] = (4, 6, 8)  # T, the minutes to heat, drawn per episode
+    minute_steps: int = 12  # control steps per 'minute' (600 = real minutes at 10 Hz)
+    start_delay: tuple[int, int] = (10, 60)  # steps the robot wanders before turning the stove on
+    tolerance: int = 4  # the heating may be off by this many steps
+    max_steps: int = 320
+
+    def __post_init__(self):
+        check_positive(self, "minute_steps", "tolerance", "max_steps")
+        if not self.durations or any(int(d) <= 0 for d in self.durations):
+            raise ValueError(f"durations must be positive minutes, got {self.durations}")
+        if not 0 <= self.start_delay[0] <= self.start_delay[1]:
+            raise ValueError(f"start_delay must be an increasing (low, high) pair, got {self.start_delay}")
+        if 2 * self.tolerance >= self.minute_steps * min(self.durations):
+            raise ValueError(f"tolerance {self.tolerance} is too wide for the shortest heating")
+
+
+QUICK = HeatStoveConfig()
+# paper: real minutes; the start is 10-130 s in, episodes are up to ~6200 steps
+PAPER = HeatStoveConfig(minute_steps=600, start_delay=(100, 1300), tolerance=100, max_steps=7000)
+
+
+@register_task("HeatStove-v0", HeatStoveConfig, {"quick": QUICK, "paper": PAPER})
+class HeatStove(Task):
+    """Event-time memory: turn the stove on, heat for T minutes, then turn it off on time."""
+
+    name = "HeatStove-v0"
+    memory_type = "event-time"
+
+    def build(self, scene: sc.Scene) -> None:
+        scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
+        scene.add_button("button", (0.14, -0.06, 0), BUTTON_RGBA)
+
+    def annotated_objects(self) -> list[str]:
+        return ["burner", "button"]
+
+    def initialize_episode(self, rng: np.random.Generator) -> None:
+        env, c = self.env, self.config
+        side = 1 if rng.random() < 0.5 else -1  # burner left and button right, or mirrored
+        burner = (-side * rng.uniform(0.08, 0.2), rng.uniform(0.0, 0.12), 0)
+        button = (side * rng.uniform(0.1, 0.22), rng.uniform(-0.16, 0.0), 0)
+        env.model.body_pos[env.model.body("burner").id] = burner  # the fixed layout, not a moved object
+        env.model.body_pos[env.model.body("button_base").id] = button
+        env.set_rgba("burner", OFF_RGBA)
+        T = int(c.durations[int(rng.integers(len(c.durations)))])
+        self.hidden = {"duration_minutes": T, "on_step": None}
+        self.is_on, self.is_down, self.off_step = False, False, None
+
+    def instruction(self) -> str:
+        return f"turn on the stove, heat it for {self.hidden['duration_minutes']} minutes, then turn it off"
+
+    @property
+    def heat_steps(self) -> int:
+        return self.hidden["duration_minutes"] * self.config.minute_steps
+
+    def after_step(self, step: int) -> None:
+        q = float(self.env.data.joint("button_joint").qpos[0])
+        if self.is_down:
+            self.is_down = q < RELEASED_Q
+            return
+        if q >= PRESSED_Q or self.off_step is not None:
+            return
+        self.is_down = True  # a press edge toggles the stove
+        if not self.is_on:
+            self.is_on, self.hidden["on_step"] = True, step
+            self.env.set_rgba("burner", ON_RGBA)
+            self.event("stove_on")
+        else:
+            self.is_on, self.off_step = False, step
+            self.env.set_rgba("burner", OFF_RGBA)
+            self.event("stove_off")
+            self.failed = not self.decision_correct()  # turning it off is final
+
+    def heated_steps(self) -> int | None:
+        return None if self.off_step is None else self.off_step - self.hidden["on_step"]
+
+    def success(self) -> bool:
+        return self.off_step is not None and not self.failed
+
+    def decision_correct(self) -> bool | None:
+        d = self.heated_steps()
+        return None if d is None else abs(d - self.heat_steps) <= self.config.tolerance
+
+    def cue_visible(self, pixels) -> bool:
+        # when it went on: seen only in the moment of the on press (the burner turning red under a
+        # just-pressed button); afterwards a red burner says that it is on, not since when
+        on = self.hidden["on_step"]
+        fresh = on is not None and self.off_step is None and self.env.step_count - on < CUE_STEPS
+        return bool(fresh and (pixels["burner"].sum() + pixels["button"].sum()) > 0)
+
+    def guess_hidden(self, rng: np.random.Generator) -> dict:
+        # a policy without memory knows T (the instruction) and the clock, not when the stove went on
+        lo, hi = self.config.start_delay
+        return {"duration_minutes": self.hidden["duration_minutes"],
+                "on_step": int(rng.integers(lo, hi + 1)) + TYPICAL_PRESS_STEPS}
+
+    def make_expert(self, rng, reactive: bool = False):
+        return HeatStoveExpert(self.env, rng, reactive)
+
+
+TYPICAL_PRESS_STEPS = 14  # from the end of the start delay to the on press registering (measured)
+
+
+class HeatStoveExpert(ScriptedExpert):
+    def script(self):
+        task = self.task
+        yield from self.hold(2)
+        yield from self.wander(self.rng.integers(task.config.start_delay[0], task.config.start_delay[1] + 1))
+        while not task.is_on:  # the on press (again, in the rare case it did not register)
+            yield from self.press("button")
+        if not self.reactive:
+            self.belief = dict(task.hidden)  # perfect memory: it saw when the stove went on
+        yield from self.wander(CUE_STEPS)
+        off_step = self.belief["on_step"] + task.heat_steps
+        hover = self.env.body_pos("button") + (0, 0, HOVER_DZ)
+        for a in self.wander(10**9):  # heating: wander until it is time to head for the button
+            if self.env.step_count >= off_step - PUSH_LEAD - self.travel_steps(hover):
+                break
+            yield a
+        self.mark_decision()
+        yield from self.set_grip(CLOSED, 1)
+        yield from self.move_to(hover, tol=0.005, speed=0.9, jitter=False)
+        yield from self.wait_until(off_step - PUSH_LEAD)
+        yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004, speed=0.5, max_steps=12,
+                                jitter=False)
+        yield from self.move_to(hover, tol=0.01, jitter=False)
+        yield from self.hold(3)
+
+    def travel_steps(self, target) -> int:
+        """A generous estimate of the steps to reach `target` at 0.9 of the maximal speed."""
+        dist = float(np.linalg.norm(np.asarray(target) - self.env.hand_pos()))
+        return int(np.ceil(dist / (0.9 * MAX_DELTA))) + 8

@@ -1,0 +1,114 @@
+"""`halo collect`, `halo data info/validate`: resume, summaries, and clear errors on bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from halo_policy.cli import main
+from halo_policy.data import DatasetStore
+from halo_policy.data.collect import CollectionSpec, collect
+
+TASK = "RetrieveObject-v0"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    summary = collect(CollectionSpec(TASK, "quick", episodes=3, out=out, seed=5), progress=False)
+    return out, summary
+
+
+def test_collect_writes_episodes_and_rates(dataset):
+    out, summary = dataset
+    store = DatasetStore(out)
+    assert store.existing_indices() == [0, 1, 2]
+    manifest = store.read_manifest()
+    assert manifest["task"] == TASK and manifest["preset"] == "quick"
+    for key in ("expert_success_rate", "reactive_success_rate"):
+        assert 0.0 <= manifest[key] <= 1.0 and manifest[key] == summary[key]
+    with store.open_episode(1) as ep:
+        assert ep.seed == 6  # episode i uses seed + i
+        assert ep.frames("agentview").shape[1:] == (64, 64, 3)
+
+
+def test_rerun_resumes_only_missing_episodes(dataset, tmp_path):
+    out, _ = dataset
+    store = DatasetStore(out)
+    before = store.episode_path(0).stat().st_mtime_ns
+    store.episode_path(2).unlink()  # as if killed while writing episode 2
+    (store.episodes_dir / "episode_000002.h5.tmp").write_bytes(b"half an episode")
+    summary = collect(CollectionSpec(TASK, "quick", episodes=3, out=out, seed=5), progress=False)
+    assert summary["collected_now"] == 1 and summary["resumed_from"] == 2
+    assert store.existing_indices() == [0, 1, 2] and not store.partial_paths()
+    assert store.episode_path(0).stat().st_mtime_ns == before  # untouched
+
+
+def test_other_task_in_directory_is_refused(dataset, capsys):
+    out, _ = dataset
+    names = sorted(p.name for p in DatasetStore(out).episode_paths())
+    rc = main(["collect", "--task", "HeatStove-v0", "--episodes", "1", "--out", str(out), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "task" in err and TASK in err
+    assert sorted(p.name for p in DatasetStore(out).episode_paths()) == names
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["collect", "--task", "NoSuch-v0", "--episodes", "1", "--out", "x"], "NoSuch-v0"),
+    (["collect", "--task", TASK, "--episodes", "0", "--out", "x"], "--episodes"),
+    (["data", "info", "/nonexistent/dataset"], "/nonexistent/dataset"),
+])
+def test_bad_input_gives_one_clear_line(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_unknown_preset_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        main(["collect", "--task", TASK, "--episodes", "1", "--out", "x", "--preset", "huge"])
+    assert "huge" in capsys.readouterr().err
+
+
+def test_info_json_and_validate_reports_corrupt_file(dataset, tmp_path, capsys):
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    import shutil
+
+    shutil.copytree(out, copy)
+    assert main(["data", "info", str(copy), "--json", str(tmp_path / "info.json")]) == 0
+    info = json.loads((tmp_path / "info.json").read_text())
+    assert info["episodes"] == 3
+    assert main(["data", "validate", str(copy)]) == 0
+    bad = DatasetStore(copy).episode_path(1)
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "validate", str(copy)])
+    assert exc.value.code == 1
+    assert bad.name in capsys.readouterr().out
+
+
+def test_video_plays_in_real_time(tmp_path):
+    import imageio.v2 as imageio
+
+    collect(CollectionSpec(TASK, "quick", episodes=1, out=tmp_path, video=True), progress=False)
+    video = tmp_path / "videos" / "episode_000000.mp4"
+    reader = imageio.get_reader(video)
+    assert reader.get_meta_data()["fps"] == pytest.approx(10 / 8, rel=0.05)
+    with DatasetStore(tmp_path).open_episode(0) as ep:
+        assert reader.count_frames() == ep.num_frames
+
+
+def test_two_workers_give_the_same_episodes(dataset, tmp_path):
+    out, _ = dataset
+    collect(CollectionSpec(TASK, "quick", episodes=2, out=tmp_path, seed=5, workers=2), progress=False)
+    import numpy as np
+
+    for i in range(2):
+        a, b = DatasetStore(out).read_episode(i), DatasetStore(tmp_path).read_episode(i)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.frames["wrist"], b.frames["wrist"])
