@@ -15,7 +15,7 @@ from halo_policy.envs.tasks.common import check_positive
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
 BURNER_RADIUS = 0.07
-PRESSED_Q, RELEASED_Q = -0.008, -0.004  # button joint: a press below, released again above (hysteresis)
+PRESSED_Q, RELEASED_Q = -0.008, -0.0065  # button joint (sags to -0.005): pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
 PUSH_LEAD = 3  # control steps from starting the push to the press registering (measured)
@@ -66,6 +66,9 @@ class HeatStove(Task):
         env.model.body_pos[env.model.body("burner").id] = burner  # the fixed layout, not a moved object
         env.model.body_pos[env.model.body("button_base").id] = button
         env.set_rgba("burner", OFF_RGBA)
+        # the cap rests on its world-fixed housing, which would stop it going down: let them pass
+        housing = env.model.geom("button_housing").id
+        env.model.geom_contype[housing] = env.model.geom_conaffinity[housing] = 0
         T = int(c.durations[int(rng.integers(len(c.durations)))])
         self.hidden = {"duration_minutes": T, "on_step": None}
         self.is_on, self.is_down, self.off_step = False, False, None

@@ -40,7 +40,7 @@ class RetrieveObjectConfig:
 
 QUICK = RetrieveObjectConfig()
 # paper: ~512 steps, i.e. ~64 memory strides and ~192 entries with 2 cameras and actions
-PAPER = RetrieveObjectConfig(show_steps=30, lower_steps=15, delay_steps=(230, 290), max_steps=700)
+PAPER = RetrieveObjectConfig(show_steps=30, lower_steps=15, delay_steps=(330, 390), max_steps=800)
 
 
 @register_task("RetrieveObject-v0", RetrieveObjectConfig, {"quick": QUICK, "paper": PAPER})
