@@ -4,7 +4,7 @@ An env is physics plus a `Task` object (dm_control style): the task builds its p
 randomises an episode, runs its scripted scene events, and says when it succeeded or failed. The env
 owns the gripper control, the cameras and the privileged annotations.
 
-Control runs at 10 Hz: one `step` applies a delta-xyz + gripper action, then 50 physics steps of 2 ms.
+Control runs at 10 Hz: one `step` applies a delta-xyz + gripper action, then 25 physics steps of 4 ms.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from halo_policy.envs import scene as sc
 
 CAMERAS = ("agentview", "wrist")
 CONTROL_HZ = 10
-SUBSTEPS = 50  # 50 x 2 ms = one 10 Hz control step
+SUBSTEPS = 25  # 25 x 4 ms = one 10 Hz control step (2 ms steps cost 1.7x and grasped no better)
 MAX_DELTA = 0.02  # metres of setpoint motion per unit action per step
 SETPOINT_LEAD = 0.04  # the setpoint never runs further than this ahead of the hand
 PROPRIO_DIM = 8  # hand xyz, hand velocity xyz, finger gap, gripper command
@@ -147,6 +147,11 @@ class HaloEnv(gym.Env):
         self.finger_qadr = [m.joint(f"hand_finger_{s}").qposadr[0] for s in ("left", "right")]
         self.finger_act = [m.actuator(f"hand_finger_{s}").id for s in ("left", "right")]
         self.hand_home = m.body("hand_mount").pos.copy()
+        self.hand_geoms = {m.geom(f"hand_{g}").id for g in ("palm", "finger_left", "finger_right")}
+        # build-time contact and gravity settings, restored at every reset (parking changes them)
+        self._geom_contype = m.geom_contype.copy()
+        self._geom_conaffinity = m.geom_conaffinity.copy()
+        self._body_gravcomp = m.body_gravcomp.copy()
         names = self.task.annotated_objects()
         self.object_names = list(names)
         self.object_bodies = [m.body(n).id for n in names]
@@ -172,6 +177,34 @@ class HaloEnv(gym.Env):
         self.data.qpos[a + 3:a + 7] = quat
         self.data.qvel[self.model.jnt_dofadr[j]:self.model.jnt_dofadr[j] + 6] = 0
 
+    def touching_hand(self, body: str) -> bool:
+        """Whether any geom of `body` is in contact with the robot's palm or fingers."""
+        b = self.model.body(body).id
+        for g1, g2 in self.data.contact.geom[: self.data.ncon]:
+            if (g1 in self.hand_geoms and self.model.geom_bodyid[g2] == b) or \
+                    (g2 in self.hand_geoms and self.model.geom_bodyid[g1] == b):
+                return True
+        return False
+
+    def resting(self, body: str, max_speed: float = 0.03) -> bool:
+        """Still and let go of (a block held still in the hand is not at rest)."""
+        j = self.model.body(body).jntadr[0]
+        dof = self.model.jnt_dofadr[j]
+        speed = float(np.linalg.norm(self.data.qvel[dof:dof + 3]))
+        return speed < max_speed and not self.touching_hand(body)
+
+    def park(self, body: str, slot: int = 0) -> None:
+        """Take an unused prop out of the episode: far from every camera, floating, no contacts.
+
+        Parked props cost the physics nothing (a prop resting on the floor costs contacts every
+        step); `reset` undoes parking."""
+        b = self.model.body(body).id
+        geoms = self.model.geom_bodyid == b
+        self.model.geom_contype[geoms] = 0
+        self.model.geom_conaffinity[geoms] = 0
+        self.model.body_gravcomp[b] = 1.0
+        self.set_free_body(body, (3.0 + 0.1 * slot, 3.0, 1.0))
+
     def set_rgba(self, geom_prefix: str, rgba) -> None:
         for g in range(self.model.ngeom):
             name = self.model.geom(g).name
@@ -182,6 +215,9 @@ class HaloEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
+        self.model.geom_contype[:] = self._geom_contype
+        self.model.geom_conaffinity[:] = self._geom_conaffinity
+        self.model.body_gravcomp[:] = self._body_gravcomp
         self.step_count = 0
         self.task.events = []
         self.task.failed = False

@@ -121,11 +121,12 @@ class ScriptedExpert:
 
     def press(self, name: str, lift_z: float = 0.16) -> Skill:
         """Press a button down with closed fingers and come back up."""
-        x, y, z = self.env.body_pos(name)
+        x, y, z = self.env.body_pos(name)  # the cap's body, at rest
         yield from self.set_grip(CLOSED, 3)
         yield from self.move_to((x, y, lift_z), tol=0.01)
-        yield from self.move_to((x, y, z + 0.12), tol=0.006, jitter=False)
-        yield from self.move_to((x, y, z + 0.085), tol=0.004, jitter=False, speed=0.4, max_steps=25)
+        yield from self.move_to((x, y, z + 0.13), tol=0.006, jitter=False)
+        # fingertips touch the cap at z + 0.106; 14 mm further is past the 12 mm travel's limit
+        yield from self.move_to((x, y, z + 0.092), tol=0.004, jitter=False, speed=0.4, max_steps=25)
         yield from self.move_to((x, y, lift_z), tol=0.015, jitter=False)
 
     def wander(self, steps: int, low=(-0.2, -0.15, 0.18), high=(0.2, 0.05, 0.28)) -> Skill:

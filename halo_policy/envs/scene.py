@@ -19,6 +19,9 @@ FINGER_OPEN = 0.045  # each finger's travel from the centre when fully open (gap
 GRASP_Z_ABOVE = 0.047  # palm height above an object's centre when its centre is between the fingertips
 PALM_MIN_Z = 0.086  # lowest useful palm height: fingertips 4 mm above the table
 CUBE_HALF = 0.02  # the 4 cm objects
+BUTTON_TRAVEL, BUTTON_CAP_HALF = 0.012, 0.012
+BUTTON_CAP_Z = 0.022 + BUTTON_TRAVEL  # cap body above the button's base, at rest
+BUTTON_PRESSED_Q = -0.008  # cap joint position below which a button counts as pressed
 
 
 def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -96,15 +99,20 @@ class Scene:
         self.bodies.append(f'<body name="{name}_lowerer" mocap="true" pos="{_v(pos)}"/>')
         self.equalities.append(f'<weld name="{name}_hold" body1="{name}_lowerer" body2="{name}" solref="0.02 1"/>')
 
-    def add_button(self, name: str, pos, rgba, half=0.03, travel=0.012) -> None:
-        """A spring-loaded push button: a cap on a vertical slide joint inside a fixed housing."""
+    def add_button(self, name: str, pos, rgba, half=0.03) -> None:
+        """A spring-loaded push button: a cap on a vertical slide joint above a fixed housing.
+
+        The housing belongs to the world, whose contacts MuJoCo never filters, so the cap floats
+        its travel above it and stops on the joint limit instead; gravity compensation keeps the
+        cap's weight from sagging the spring. The cap body rests at BUTTON_CAP_Z above `pos`.
+        """
         self.bodies.append(
             f'<body name="{name}_base" pos="{_v(pos)}">'
-            f'<geom name="{name}_housing" type="box" size="{half + 0.008} {half + 0.008} 0.01" pos="0 0 0.01" rgba="0.3 0.3 0.32 1"/>'
-            f'<body name="{name}" pos="0 0 0.02"><joint name="{name}_joint" type="slide" axis="0 0 1" '
-            f'range="-{travel} 0" stiffness="40" damping="2" springref="0" limited="true"/>'
-            f'<geom name="{name}" type="box" size="{half} {half} 0.012" pos="0 0 0.012" rgba="{_v(rgba)}" mass="0.02"/>'
-            f"</body></body>"
+            f'<geom name="{name}_housing" type="box" size="{half + 0.008} {half + 0.008} 0.01" pos="0 0 0.01" '
+            f'rgba="0.3 0.3 0.32 1"/><body name="{name}" pos="0 0 {BUTTON_CAP_Z}" gravcomp="1">'
+            f'<joint name="{name}_joint" type="slide" axis="0 0 1" range="-{BUTTON_TRAVEL} 0" stiffness="40" damping="2" '
+            f'springref="0"/><geom name="{name}" type="box" size="{half} {half} {BUTTON_CAP_HALF}" '
+            f'pos="0 0 {BUTTON_CAP_HALF}" rgba="{_v(rgba)}" mass="0.02"/></body></body>'
         )
 
     def add_gripper(self, prefix: str, home, cameras: bool) -> None:
@@ -119,7 +127,7 @@ class Scene:
         return f"""
 <mujoco model="halo_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="0.004" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
     <global offwidth="{max(self.image_size, 256)}" offheight="{max(self.image_size, 256)}"/>
     <quality shadowsize="0"/>

@@ -1,1 +1,221 @@
-"""Placeholder: being written."""
+"""CollabStore: a partner stores some purple blocks; complete them to `total`, then add the green one."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from halo_policy.envs import scene as sc
+from halo_policy.envs.base import MAX_DELTA, SETPOINT_LEAD, Task
+from halo_policy.envs.experts import ScriptedExpert
+from halo_policy.envs.registry import register_task
+from halo_policy.envs.tasks.common import check_positive
+
+PURPLE, GREEN, BIN_RGBA = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1), (0.45, 0.32, 0.22, 1)
+BIN_HALF, WALL_H = 0.095, 0.145  # inner half width; walls tall enough to hide the contents from the front
+SLOTS = [(x, y) for y in (-0.055, 0.0, 0.055) for x in (-0.03, 0.03)]  # in the bin; fingers close along x
+RELEASE_Z, CARRY_Z = 0.085, 0.27  # block centre when let go (above stored blocks), palm height over walls
+PARTNER_LIFT_Z, PICK_Z = 0.24, 0.14  # the partner's carrying height; the robot's over its own pile
+MAX_PILE = 5
+PILE_CELLS = [(x, y) for x in (-0.30, -0.21, -0.12) for y in (-0.22, -0.14, -0.06)]
+PARTNER_HOME = np.array([0.40, 0.20, 0.30])  # its mount; it reaches x 0.0 .. 0.8
+PARK = np.array([0.62, 0.20, 0.32])  # out of both cameras' views, like its supply on the shelf
+SUPPLY_X, SUPPLY_Y = 0.62, (0.10, 0.20, 0.30)
+WATCH = np.array([-0.17, -0.12, 0.26])  # the robot waits here, away from the partner's path
+LEFT_LOW, LEFT_HIGH = (-0.28, -0.2, 0.2), (-0.1, -0.04, 0.28)
+
+
+@dataclass(frozen=True)
+class CollabStoreConfig:
+    total: int = 3  # purple blocks wanted in the bin; the partner stores 1..total of them
+    pile_size: tuple[int, int] = (3, 5)  # the robot's purple blocks, drawn per episode
+    partner_delay: tuple[int, int] = (0, 5)  # steps before the partner starts
+    partner_pause: tuple[int, int] = (0, 4)  # steps the partner rests after each block
+    robot_wait: tuple[int, int] = (0, 4)  # steps the robot idles after the partner has gone
+    max_steps: int = 800
+
+    def __post_init__(self):
+        check_positive(self, "max_steps")
+        if not 2 <= self.total <= 3:
+            raise ValueError(f"total must be 2 or 3 (the bin holds six blocks), got {self.total}")
+        if not self.total - 1 <= self.pile_size[0] <= self.pile_size[1] <= MAX_PILE:
+            raise ValueError(f"pile_size must be a (low, high) pair in [{self.total - 1}, {MAX_PILE}], "
+                             f"got {self.pile_size}")
+        for name in ("partner_delay", "partner_pause", "robot_wait"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be an increasing (low, high) pair, got {(lo, hi)}")
+
+
+QUICK = CollabStoreConfig()
+# paper: ~2048 steps, the partner and the robot idle between moves
+PAPER = CollabStoreConfig(partner_delay=(100, 300), partner_pause=(60, 200), robot_wait=(1000, 1400),
+                          max_steps=3000)
+
+
+@register_task("CollabStore-v0", CollabStoreConfig, {"quick": QUICK, "paper": PAPER})
+class CollabStore(Task):
+    """Counting memory: the partner stores P purple blocks; add total - P, then the green block."""
+
+    name = "CollabStore-v0"
+    memory_type = "counting"
+
+    def build(self, scene: sc.Scene) -> None:
+        scene.bodies.append('<body name="shelf" pos="0.64 0.2 -0.02"><geom name="shelf" type="box" '
+                            'size="0.14 0.22 0.02" rgba="0.5 0.45 0.4 1"/></body>')  # beside the table
+        scene.add_gripper("partner", PARTNER_HOME, cameras=False)
+        scene.add_bin("bin", (0.12, 0.06, 0), BIN_HALF, WALL_H, BIN_RGBA)
+        for i in range(self.config.total):
+            scene.add_cube(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF), PURPLE)
+        for j in range(MAX_PILE):
+            scene.add_cube(f"rblock{j}", (-0.4, 0.35 - 0.05 * j, sc.CUBE_HALF), PURPLE)
+        scene.add_cube("green", (-0.45, 0.3, sc.CUBE_HALF), GREEN)
+
+    def annotated_objects(self) -> list[str]:
+        return (["bin", "green"] + [f"pblock{i}" for i in range(self.config.total)]
+                + [f"rblock{j}" for j in range(MAX_PILE)])
+
+    def initialize_episode(self, rng: np.random.Generator) -> None:
+        env, c = self.env, self.config
+        self.bin_xy = np.array([rng.uniform(0.1, 0.16), rng.uniform(0.02, 0.1)])
+        env.model.body_pos[env.model.body("bin").id][:2] = self.bin_xy  # the fixed layout
+        P = int(rng.integers(1, c.total + 1))
+        self.hidden = {"partner_blocks": P, "total": c.total}
+        for i in range(c.total):
+            env.set_free_body(f"pblock{i}", (SUPPLY_X + rng.uniform(-0.02, 0.02), SUPPLY_Y[i], sc.CUBE_HALF))
+        n = int(rng.integers(c.pile_size[0], c.pile_size[1] + 1))
+        cells = rng.permutation(len(PILE_CELLS))[: n + 1]
+        self.pile = [f"rblock{j}" for j in range(n)]
+        self.purples = [f"pblock{i}" for i in range(c.total)] + self.pile
+        for k, body in enumerate(self.pile + ["green"]):
+            x, y = PILE_CELLS[cells[k]]
+            env.set_free_body(body, (x + rng.uniform(-0.01, 0.01), y + rng.uniform(-0.01, 0.01), sc.CUBE_HALF))
+        for j in range(n, MAX_PILE):  # unused this episode
+            env.park(f"rblock{j}", slot=j)
+        # the partner starts parked, fingers open
+        d = env.data
+        for a, v in zip("xyz", PARK - PARTNER_HOME):
+            d.qpos[env.model.joint(f"partner_{a}").qposadr[0]] = v
+        for s in ("left", "right"):
+            d.qpos[env.model.joint(f"partner_finger_{s}").qposadr[0]] = -sc.FINGER_OPEN
+        self.p_set, self.p_grip = PARK.copy(), -1.0
+        self._drive_partner()
+        order = rng.permutation(len(SLOTS))
+        self.partner = self.partner_script(rng, [SLOTS[k] for k in order[:P]])
+        self.partner_done, self.stored = False, set()
+
+    def instruction(self) -> str:
+        return (f"your partner put some purple blocks in the bin: add purple blocks until there are "
+                f"{self.config.total}, then add the green block")
+
+    # --- the scripted partner (driven here: the env only drives the robot's gripper) -------------
+    def _drive_partner(self) -> None:
+        d = self.env.data
+        d.ctrl[[self.env.model.actuator(f"partner_{a}").id for a in "xyz"]] = self.p_set - PARTNER_HOME
+        for s in ("left", "right"):
+            d.ctrl[self.env.model.actuator(f"partner_finger_{s}").id] = -sc.FINGER_OPEN * (1 - self.p_grip) / 2
+
+    def _goto(self, target, speed: float, tol: float = 0.005, max_steps: int = 150):
+        target = np.asarray(target, dtype=float)
+        for _ in range(max_steps):
+            pos = self.env.body_pos("partner")
+            if np.linalg.norm(target - pos) < tol:
+                return
+            step = np.clip(target - self.p_set, -speed * MAX_DELTA, speed * MAX_DELTA)
+            self.p_set = np.clip(self.p_set + step, pos - SETPOINT_LEAD, pos + SETPOINT_LEAD)
+            yield
+
+    def _grip(self, grip: float, steps: int):
+        self.p_grip = grip
+        for _ in range(steps):
+            yield
+
+    def partner_script(self, rng, slots):
+        c = self.config
+        speed = rng.uniform(1.0, 1.3)
+        yield from self._grip(-1.0, int(rng.integers(c.partner_delay[0], c.partner_delay[1] + 1)))
+        for i, (sx, sy) in enumerate(slots):
+            x, y, _ = self.env.body_pos(f"pblock{i}")
+            yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
+            yield from self._goto((x, y, sc.PALM_MIN_Z), speed * 0.8)
+            yield from self._grip(1.0, 5)
+            yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
+            bx, by = self.bin_xy + (sx, sy)
+            yield from self._goto((bx, by, PARTNER_LIFT_Z), speed, tol=0.006)
+            yield from self._goto((bx, by, RELEASE_Z + sc.GRASP_Z_ABOVE), speed * 0.8)
+            yield from self._grip(-1.0, 4)
+            yield from self._goto((bx, by, PARTNER_LIFT_Z), speed, tol=0.02)
+            yield from self._grip(-1.0, int(rng.integers(c.partner_pause[0], c.partner_pause[1] + 1)))
+        yield from self._goto(PARK, speed, tol=0.02)
+        self.partner_done = True
+        self.event("partner_gone")
+
+    def before_step(self, step: int) -> None:
+        next(self.partner, None)
+        self._drive_partner()
+
+    # --- bookkeeping -----------------------------------------------------------------------------
+    def in_bin(self, body: str) -> bool:
+        p = self.env.body_pos(body)
+        return bool(np.all(np.abs(p[:2] - self.bin_xy) < BIN_HALF) and p[2] < 0.05)
+
+    def purple_in_bin(self) -> int:
+        return sum(self.in_bin(b) for b in self.purples)
+
+    def after_step(self, step: int) -> None:
+        for b in self.purples + ["green"]:
+            if b not in self.stored and self.in_bin(b):
+                self.stored.add(b)
+                self.event({"p": "partner_stored_block", "r": "robot_stored_block"}.get(b[0], "green_stored"))
+                if b == "green":
+                    self.failed = not self.decision_correct()  # the green block ends the episode
+
+    def success(self) -> bool:
+        return "green" in self.stored and not self.failed
+
+    def decision_correct(self) -> bool | None:
+        return None if "green" not in self.stored else self.purple_in_bin() == self.config.total
+
+    def cue_visible(self, pixels) -> bool:
+        # how many are in: the partner's blocks seen (carried, or stored and seen from above), or
+        # any purple block seen lying in the bin; the supply and the partner stay out of view
+        seen = [f"pblock{i}" for i in range(self.config.total)] + [b for b in self.pile if b in self.stored]
+        return bool(any(pixels[b].sum() > 0 for b in seen))
+
+    def guess_hidden(self, rng: np.random.Generator) -> dict:
+        return {"partner_blocks": int(rng.integers(1, self.config.total + 1)), "total": self.config.total}
+
+    def free_slot(self) -> np.ndarray:
+        """The first bin slot no block lies in (read from the scene, like any placing skill would)."""
+        taken = [self.env.body_pos(b)[:2] for b in self.purples + ["green"] if self.in_bin(b)]
+        for s in SLOTS:
+            xy = self.bin_xy + s
+            if all(np.linalg.norm(xy - t) > 0.025 for t in taken):
+                return np.array([*xy, RELEASE_Z])
+        return np.array([*self.bin_xy, RELEASE_Z + 0.04])  # full: drop on top
+
+    def make_expert(self, rng, reactive: bool = False):
+        return CollabStoreExpert(self.env, rng, reactive)
+
+
+class CollabStoreExpert(ScriptedExpert):
+    def script(self):
+        task, c = self.task, self.task.config
+        yield from self.move_to(WATCH, tol=0.01)
+        while not task.partner_done:  # watch the partner (idling on the left, out of its way)
+            yield from self.hold(1)
+        yield from self.wander(self.rng.integers(c.robot_wait[0], c.robot_wait[1] + 1), LEFT_LOW, LEFT_HIGH)
+        self.mark_decision()  # purple or green first: how many did the partner store?
+        for body in task.pile[: max(0, c.total - self.belief["partner_blocks"])] + ["green"]:
+            yield from self.clear_bin()
+            yield from self.grasp_body(body, lift_z=PICK_Z)
+            yield from self.release_at(task.free_slot(), lift_z=CARRY_Z)
+        yield from self.hold(3)
+
+    def clear_bin(self):
+        """From above the bin, first get left of its walls (fingers included) while still high."""
+        hand = self.env.hand_pos()
+        exit_x = self.task.bin_xy[0] - BIN_HALF - 0.085  # the left wall's outside, plus the open fingers
+        if hand[0] > exit_x:
+            yield from self.move_to((exit_x, hand[1], CARRY_Z), tol=0.03)

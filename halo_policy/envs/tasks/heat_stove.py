@@ -15,10 +15,11 @@ from halo_policy.envs.tasks.common import check_positive
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
 BURNER_RADIUS = 0.07
-PRESSED_Q, RELEASED_Q = -0.008, -0.0065  # button joint (sags to -0.005): pressed below, released above
+PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
 PUSH_LEAD = 3  # control steps from starting the push to the press registering (measured)
+TYPICAL_PRESS_STEPS = 18  # from the end of the start delay to the on press registering (median, measured)
 
 
 @dataclass(frozen=True)
@@ -66,15 +67,16 @@ class HeatStove(Task):
         env.model.body_pos[env.model.body("burner").id] = burner  # the fixed layout, not a moved object
         env.model.body_pos[env.model.body("button_base").id] = button
         env.set_rgba("burner", OFF_RGBA)
-        # the cap rests on its world-fixed housing, which would stop it going down: let them pass
-        housing = env.model.geom("button_housing").id
-        env.model.geom_contype[housing] = env.model.geom_conaffinity[housing] = 0
         T = int(c.durations[int(rng.integers(len(c.durations)))])
         self.hidden = {"duration_minutes": T, "on_step": None}
         self.is_on, self.is_down, self.off_step = False, False, None
 
     def instruction(self) -> str:
         return f"turn on the stove, heat it for {self.hidden['duration_minutes']} minutes, then turn it off"
+
+    def hover_pos(self) -> np.ndarray:
+        """The palm's waiting place above the button's cap (its unloaded height)."""
+        return self.env.body_pos("button_base") + (0, 0, sc.BUTTON_CAP_Z + HOVER_DZ)
 
     @property
     def heat_steps(self) -> int:
@@ -125,35 +127,38 @@ class HeatStove(Task):
         return HeatStoveExpert(self.env, rng, reactive)
 
 
-TYPICAL_PRESS_STEPS = 14  # from the end of the start delay to the on press registering (measured)
-
-
 class HeatStoveExpert(ScriptedExpert):
     def script(self):
         task = self.task
         yield from self.hold(2)
         yield from self.wander(self.rng.integers(task.config.start_delay[0], task.config.start_delay[1] + 1))
         while not task.is_on:  # the on press (again, in the rare case it did not register)
-            yield from self.press("button")
+            yield from self.push()
         if not self.reactive:
             self.belief = dict(task.hidden)  # perfect memory: it saw when the stove went on
         yield from self.wander(CUE_STEPS)
         off_step = self.belief["on_step"] + task.heat_steps
-        hover = self.env.body_pos("button") + (0, 0, HOVER_DZ)
         for a in self.wander(10**9):  # heating: wander until it is time to head for the button
-            if self.env.step_count >= off_step - PUSH_LEAD - self.travel_steps(hover):
+            if self.env.step_count >= off_step - PUSH_LEAD - self.travel_steps(task.hover_pos()):
                 break
             yield a
         self.mark_decision()
-        yield from self.set_grip(CLOSED, 1)
-        yield from self.move_to(hover, tol=0.005, speed=0.9, jitter=False)
-        yield from self.wait_until(off_step - PUSH_LEAD)
-        yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004, speed=0.5, max_steps=12,
-                                jitter=False)
-        yield from self.move_to(hover, tol=0.01, jitter=False)
+        yield from self.push(at=off_step)
         yield from self.hold(3)
 
+    def push(self, at: int | None = None):
+        """Press the button down with closed fingers from just above it, landing at step `at` if given."""
+        hover = self.task.hover_pos()
+        yield from self.set_grip(CLOSED, 1)
+        yield from self.move_to(hover + (0, 0, 0.03), tol=0.01, speed=max(self.style.speed, 0.8))
+        yield from self.move_to(hover, tol=0.005, jitter=False)
+        if at is not None:
+            yield from self.wait_until(at - PUSH_LEAD)
+        yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004, speed=0.5, max_steps=6,
+                                jitter=False)
+        yield from self.move_to(hover + (0, 0, 0.04), tol=0.01, jitter=False)
+
     def travel_steps(self, target) -> int:
-        """A generous estimate of the steps to reach `target` at 0.9 of the maximal speed."""
+        """A generous estimate of the steps to reach `target` (and settle there) at 0.8 of full speed."""
         dist = float(np.linalg.norm(np.asarray(target) - self.env.hand_pos()))
-        return int(np.ceil(dist / (0.9 * MAX_DELTA))) + 8
+        return int(np.ceil(dist / (0.8 * MAX_DELTA))) + 8

@@ -83,8 +83,8 @@ class RetrieveObject(Task):
         for j in range(self.config.max_distractors):
             colour = DISTRACTOR_COLOURS[int(rng.integers(len(DISTRACTOR_COLOURS)))]
             env.set_rgba(f"distractor{j}", colour)
-            if j >= n:  # unused: off the table's visible area, far to the side
-                env.set_free_body(f"distractor{j}", (0.45 + 0.05 * j, 0.35, sc.CUBE_HALF))
+            if j >= n:
+                env.park(f"distractor{j}", slot=j)
             elif free_slots and rng.random() < 0.5:
                 env.set_free_body(f"distractor{j}", (self.slot_x[free_slots.pop()], SLOT_Y, sc.CUBE_HALF))
             else:
@@ -121,7 +121,7 @@ class RetrieveObject(Task):
 
     def success(self) -> bool:
         pos = self.env.body_pos("target")
-        return in_disc(pos, GOAL_XY, GOAL_RADIUS) and pos[2] < 0.03 and self.env.finger_gap() > 0.05
+        return in_disc(pos, GOAL_XY, GOAL_RADIUS) and pos[2] < 0.03 and self.env.resting("target")
 
     def decision_correct(self) -> bool | None:
         return None if self.lifted is None else self.lifted == self.hidden["target_slot"]

@@ -19,7 +19,7 @@ SLOT_JITTER = (0.015, 0.02)  # x, y jitter of each plate around its slot
 SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.07, 0.03
 SINK_FLOOR_Z = 0.004
 CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
-REST_Z, LIFTED_Z, REST_SPEED, OPEN_GAP = 0.035, 0.07, 0.03, 0.06
+REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.07, 0.03
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class ReturnToContainerConfig:
 
 QUICK = ReturnToContainerConfig()
 # paper: ~512 steps, i.e. ~64 memory strides
-PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(300, 360), max_steps=700)
+PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(355, 415), max_steps=700)
 
 
 @register_task("ReturnToContainer-v0", ReturnToContainerConfig, {"quick": QUICK, "paper": PAPER})
@@ -86,13 +86,6 @@ class ReturnToContainer(Task):
         return "put the block in the sink, then put it back on the plate it came from"
 
     # --- state of the block ----------------------------------------------------------------------
-    def _resting(self) -> bool:
-        env = self.env
-        j = env.model.body("block").jntadr[0]
-        d = env.model.jnt_dofadr[j]
-        speed = float(np.linalg.norm(env.data.qvel[d:d + 3]))
-        return speed < REST_SPEED and env.finger_gap() > OPEN_GAP
-
     def _plate_under(self, pos) -> int | None:
         if pos[2] > REST_Z:
             return None
@@ -106,10 +99,10 @@ class ReturnToContainer(Task):
         if self.phase in (0, 2) and pos[2] > LIFTED_Z:
             self.event("picked_from_plate" if self.phase == 0 else "picked_from_sink")
             self.phase += 1
-        elif self.phase == 1 and self._in_sink(pos) and self._resting():
+        elif self.phase == 1 and self._in_sink(pos) and self.env.resting("block", REST_SPEED):
             self.event("placed_in_sink")
             self.phase = 2
-        elif self.phase == 3 and self._resting():
+        elif self.phase == 3 and self.env.resting("block", REST_SPEED):
             plate = self._plate_under(pos)
             if plate is not None:
                 self.placed = plate
@@ -121,8 +114,7 @@ class ReturnToContainer(Task):
     def success(self) -> bool:
         if self.placed != self.hidden["source_plate"]:
             return False
-        pos = self.env.body_pos("block")
-        return self._plate_under(pos) == self.placed and self.env.finger_gap() > OPEN_GAP
+        return self._plate_under(self.env.body_pos("block")) == self.placed and self.env.resting("block", REST_SPEED)
 
     def decision_correct(self) -> bool | None:
         return None if self.placed is None else self.placed == self.hidden["source_plate"]

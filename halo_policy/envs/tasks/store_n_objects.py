@@ -8,31 +8,33 @@ import numpy as np
 
 from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
-from halo_policy.envs.experts import ScriptedExpert
+from halo_policy.envs.experts import OPEN, ScriptedExpert, Skill
 from halo_policy.envs.registry import register_task
 from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive
 
-BIN_XY, BIN_HALF, BIN_WALL_H, BIN_FLOOR_Z = (0.19, 0.18), 0.09, 0.13, 0.004
+BIN_XY, BIN_HALF, BIN_WALL_H, BIN_FLOOR_Z = (0.19, 0.2), 0.075, 0.10, 0.004
 BIN_RGBA = (0.42, 0.42, 0.46, 1)
-BUTTON_XY, BUTTON_RGBA = (-0.2, 0.17), (0.85, 0.15, 0.15, 1)
-CUBE_AREA = ((-0.28, -0.24), (0.28, 0.0))  # (x, y) low and high corners of the start area
+BUTTON_XY, BUTTON_RGBA = (-0.21, -0.1), (0.85, 0.15, 0.15, 1)
+CUBE_AREA = ((-0.06, -0.21), (0.3, 0.07))  # (x, y) low and high corners of the start area
 MIN_SPACING = 0.09  # between cube centres: an open finger never touches a neighbour
 DROP_SPOTS = np.array([(-0.03, -0.03), (0.03, -0.03), (-0.03, 0.03), (0.03, 0.03)])
-CARRY_Z = 0.25  # palm height with a block: fingertips clear the bin's tall walls
+CARRY_Z = 0.20  # palm height with a block: fingertips clear the bin's tall walls
+DROP_PALM_Z = BIN_WALL_H + 0.012 + 0.006  # the palm's underside just above the walls
+PART_OPEN = -0.55  # gripper command for a finger gap of ~7 cm: the block falls, the fingers miss the walls
 # after storing, the hand waits over the front of the table, where the walls hide the bin's floor
-WAIT_LOW, WAIT_HIGH = (-0.24, -0.22, 0.16), (0.06, -0.08, 0.22)
+WAIT_LOW, WAIT_HIGH = (-0.12, -0.14, 0.15), (0.12, -0.03, 0.20)
 CYCLE_EST, PRESS_EST = 75, 40  # steps of one pick-and-store cycle and of the press, for pacing
-PRESSED_Q, REST_SPEED, OPEN_GAP = -0.008, 0.03, 0.06
 
 
 @dataclass(frozen=True)
 class StoreNObjectsConfig:
-    num_to_store: tuple[int, ...] = (1, 2)  # N, drawn per episode
+    # N, drawn per episode; N >= 2 so that a wrong guess of M always stops early or late
+    num_to_store: tuple[int, ...] = (2, 3)
     extra_objects: tuple[int, ...] = (1, 2)  # M - N, drawn per episode
-    hold_steps: tuple[int, int] = (3, 8)  # robot still at the start
-    gap_steps: tuple[int, int] = (4, 12)  # wandering after each stored block, before deciding
+    hold_steps: tuple[int, int] = (2, 5)  # robot still at the start
+    gap_steps: tuple[int, int] = (2, 8)  # wandering after each stored block, before deciding
     target_steps: int = 0  # if > 0, gaps are stretched so the expert's episode lasts about this long
-    max_steps: int = 420
+    max_steps: int = 600
 
     def __post_init__(self):
         check_positive(self, "max_steps")
@@ -72,11 +74,7 @@ class StoreNObjects(Task):
         scene.add_bin("bin", (*BIN_XY, 0), BIN_HALF, BIN_WALL_H, BIN_RGBA)
         scene.add_button("button", (*BUTTON_XY, 0), BUTTON_RGBA)
         for j in range(self.config.max_objects):
-            scene.add_cube(f"cube{j}", self._parked(j), DISTRACTOR_COLOURS[0])
-
-    @staticmethod
-    def _parked(j: int):
-        return (1.2 + 0.08 * j, 1.2, -0.75 + sc.CUBE_HALF)  # on the floor, out of every view
+            scene.add_cube(f"cube{j}", (0.3, 0.3 - 0.05 * j, sc.CUBE_HALF), DISTRACTOR_COLOURS[0])
 
     def annotated_objects(self) -> list[str]:
         return [f"cube{j}" for j in range(self.config.max_objects)] + ["bin", "button"]
@@ -88,7 +86,7 @@ class StoreNObjects(Task):
         self.hidden = {"num_objects": M, "num_to_store": N}
         self.bin_xy = np.asarray(BIN_XY) + rng.uniform(-1, 1, 2) * (0.03, 0.01)
         env.model.body_pos[env.model.body("bin").id] = (*self.bin_xy, 0)
-        self.button_xy = np.asarray(BUTTON_XY) + rng.uniform(-1, 1, 2) * (0.04, 0.02)
+        self.button_xy = np.asarray(BUTTON_XY) + rng.uniform(-1, 1, 2) * (0.03, 0.05)
         env.model.body_pos[env.model.body("button_base").id] = (*self.button_xy, 0)
         self.button_qadr = env.model.joint("button_joint").qposadr[0]
         colour = DISTRACTOR_COLOURS[int(rng.integers(len(DISTRACTOR_COLOURS)))]
@@ -99,7 +97,7 @@ class StoreNObjects(Task):
                 yaw = rng.uniform(-0.4, 0.4)
                 env.set_free_body(f"cube{j}", (*xy[j], sc.CUBE_HALF), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
             else:
-                env.set_free_body(f"cube{j}", self._parked(j))
+                env.park(f"cube{j}", slot=j)
         self.cubes = [f"cube{j}" for j in range(M)]
         self.stored: set[str] = set()
         self.pressed_count: int | None = None  # blocks in the bin when the button went down
@@ -128,18 +126,13 @@ class StoreNObjects(Task):
         """Blocks still out on the table (what the robot can see without remembering)."""
         return [n for n in self.cubes if not self.in_bin(n) and self.env.body_pos(n)[2] < 0.06]
 
-    def _speed(self, name: str) -> float:
-        d = self.env.model.jnt_dofadr[self.env.model.body(name).jntadr[0]]
-        return float(np.linalg.norm(self.env.data.qvel[d:d + 3]))
-
     def after_step(self, step: int) -> None:
         env = self.env
         for n in self.cubes:
-            if n not in self.stored and self.in_bin(n) and self._speed(n) < REST_SPEED \
-                    and env.finger_gap() > OPEN_GAP:
+            if n not in self.stored and self.in_bin(n) and self.env.resting(n):
                 self.stored.add(n)
                 self.event("stored_block")
-        if self.pressed_count is None and env.data.qpos[self.button_qadr] < PRESSED_Q:
+        if self.pressed_count is None and env.data.qpos[self.button_qadr] < sc.BUTTON_PRESSED_Q:
             self.pressed_count = sum(self.in_bin(n) for n in self.cubes)
             self.event("button_pressed")
             self.failed = self.pressed_count != self.hidden["num_to_store"]
@@ -169,23 +162,31 @@ class StoreNObjectsExpert(ScriptedExpert):
         yield from self.hold(self.rng.integers(c.hold_steps[0], c.hold_steps[1] + 1))
         stored = 0
         while True:
-            remaining = task.on_table()
-            if stored:  # come back to the front, let time pass, then decide from memory
+            if stored:  # back over the front of the table, let time pass, then decide from memory
                 yield from self.move_to(self.rng.uniform(WAIT_LOW, WAIT_HIGH), tol=0.02)
                 yield from self.wander(self._gap(stored, N), WAIT_LOW, WAIT_HIGH)
                 self.mark_decision()
-                remaining = task.on_table()
-                if not remaining or M - len(remaining) >= N:
-                    break
+            remaining = task.on_table()  # seen; how many went into the bin must be remembered
+            if not remaining or (stored and M - len(remaining) >= N):
+                break
             yield from self.grasp_body(remaining[self.rng.integers(len(remaining))], lift_z=CARRY_Z)
-            spot = task.bin_xy + DROP_SPOTS[stored % 4] + self.rng.uniform(-0.004, 0.004, 2)
-            z = BIN_FLOOR_Z + sc.CUBE_HALF + 0.03 + 2 * sc.CUBE_HALF * (stored // 4)
-            yield from self.release_at((*spot, z), lift_z=CARRY_Z)
-            # out over the front wall before going down, or the fingers catch on it
-            yield from self.move_to((spot[0], task.bin_xy[1] - BIN_HALF - 0.07, CARRY_Z), tol=0.02)
+            spot = task.bin_xy + DROP_SPOTS[stored % 4] + self.rng.uniform(-0.005, 0.005, 2)
+            yield from self.drop_into(spot)
             stored += 1
         yield from self.press("button")
         yield from self.hold(3)
+
+    def drop_into(self, xy) -> Skill:
+        """Lower the held block into the bin, palm just above the walls, and open the fingers only
+        part way, so they stay clear of the walls; the block drops ~5 cm onto the floor."""
+        yield from self.move_to((*xy, CARRY_Z), tol=0.008)
+        yield from self.move_to((*xy, DROP_PALM_Z), tol=0.006, jitter=False, speed=0.6, max_steps=40)
+        yield from self.set_grip(PART_OPEN, 3)
+        yield from self.move_to((*xy, CARRY_Z), tol=0.015, jitter=False)
+        # out over the front wall before going down, or the fingers catch on it
+        self.grip = OPEN
+        yield from self.move_to((xy[0], self.task.bin_xy[1] - BIN_HALF - 0.05, CARRY_Z), tol=0.02)
+        yield from self.pause()
 
     def _gap(self, stored: int, planned: int) -> int:
         c = self.task.config
