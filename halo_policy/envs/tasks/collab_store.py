@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import MAX_DELTA, SETPOINT_LEAD, Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import check_positive
+from halo_policy.envs.tasks.common import check_positive, check_ranges
 
 PURPLE, GREEN, BIN_RGBA = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1), (0.45, 0.32, 0.22, 1)
 BIN_HALF, WALL_H = 0.095, 0.145  # inner half width; walls tall enough to hide the contents from the front
@@ -42,10 +42,7 @@ class CollabStoreConfig:
         if not self.total - 1 <= self.pile_size[0] <= self.pile_size[1] <= MAX_PILE:
             raise ValueError(f"pile_size must be a (low, high) pair in [{self.total - 1}, {MAX_PILE}], "
                              f"got {self.pile_size}")
-        for name in ("partner_delay", "partner_pause", "robot_wait"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ValueError(f"{name} must be an increasing (low, high) pair, got {(lo, hi)}")
+        check_ranges(self, "partner_delay", "partner_pause", "robot_wait")
 
 
 QUICK = CollabStoreConfig()

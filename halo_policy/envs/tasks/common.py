@@ -18,3 +18,11 @@ def check_positive(config, *names: str) -> None:
 
 def in_disc(pos, centre, radius: float) -> bool:
     return float(np.hypot(pos[0] - centre[0], pos[1] - centre[1])) < radius
+
+
+def check_ranges(config, *names: str) -> None:
+    """Each named field must be a (low, high) pair of non-negative steps with low <= high."""
+    for name in names:
+        value = getattr(config, name)
+        if len(value) != 2 or not 0 <= value[0] <= value[1]:
+            raise ValueError(f"{type(config).__name__}.{name} must be an increasing (low, high) pair, got {value!r}")

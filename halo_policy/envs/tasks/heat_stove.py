@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import MAX_DELTA, Task
 from halo_policy.envs.experts import CLOSED, ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import check_positive
+from halo_policy.envs.tasks.common import check_positive, check_ranges
 
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
@@ -34,8 +34,7 @@ class HeatStoveConfig:
         check_positive(self, "minute_steps", "tolerance", "max_steps")
         if not self.durations or any(int(d) <= 0 for d in self.durations):
             raise ValueError(f"durations must be positive minutes, got {self.durations}")
-        if not 0 <= self.start_delay[0] <= self.start_delay[1]:
-            raise ValueError(f"start_delay must be an increasing (low, high) pair, got {self.start_delay}")
+        check_ranges(self, "start_delay")
         if 2 * self.tolerance >= self.minute_steps * min(self.durations):
             raise ValueError(f"tolerance {self.tolerance} is too wide for the shortest heating")
 

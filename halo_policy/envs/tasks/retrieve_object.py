@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, in_disc
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc
 
 TARGET_RGBA = (0.85, 0.1, 0.1, 1)
 COVER_HALF, COVER_HEIGHT, KNOB_HALF = 0.036, 0.07, 0.015
@@ -34,8 +34,7 @@ class RetrieveObjectConfig:
         check_positive(self, "num_slots", "show_steps", "lower_steps", "max_steps")
         if not 2 <= self.num_slots <= 4:
             raise ValueError(f"num_slots must be between 2 and 4, got {self.num_slots}")
-        if not 0 <= self.delay_steps[0] <= self.delay_steps[1]:
-            raise ValueError(f"delay_steps must be an increasing (low, high) pair, got {self.delay_steps}")
+        check_ranges(self, "delay_steps")
 
 
 QUICK = RetrieveObjectConfig()

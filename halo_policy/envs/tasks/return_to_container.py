@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, in_disc
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc
 
 BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
 PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
@@ -33,10 +33,7 @@ class ReturnToContainerConfig:
         check_positive(self, "num_plates", "max_steps")
         if not 2 <= self.num_plates <= 4:
             raise ValueError(f"num_plates must be between 2 and 4, got {self.num_plates}")
-        for name in ("hold_steps", "delay_steps"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ValueError(f"{name} must be an increasing (low, high) pair, got {getattr(self, name)}")
+        check_ranges(self, "hold_steps", "delay_steps")
 
 
 QUICK = ReturnToContainerConfig()

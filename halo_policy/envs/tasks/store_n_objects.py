@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import OPEN, ScriptedExpert, Skill
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges
 
 BIN_XY, BIN_HALF, BIN_WALL_H, BIN_FLOOR_Z = (0.19, 0.2), 0.075, 0.10, 0.004
 BIN_RGBA = (0.42, 0.42, 0.46, 1)
@@ -45,10 +45,7 @@ class StoreNObjectsConfig:
         if max(self.num_to_store) + max(self.extra_objects) > 8:
             raise ValueError("num_to_store + extra_objects must be at most 8 blocks, got "
                              f"{max(self.num_to_store) + max(self.extra_objects)}")
-        for name in ("hold_steps", "gap_steps"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ValueError(f"{name} must be an increasing (low, high) pair, got {getattr(self, name)}")
+        check_ranges(self, "hold_steps", "gap_steps")
         if self.target_steps < 0:
             raise ValueError(f"target_steps must be >= 0, got {self.target_steps}")
 
