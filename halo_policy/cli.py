@@ -94,11 +94,11 @@ def _write_json(path, obj) -> None:
 
 def _print_table(header, rows) -> None:
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
-    line = "  ".join(f"{h:<{w}}" for h, w in zip(header, widths))
+    line = "  ".join(f"{h:<{w}}" for h, w in zip(header, widths)).rstrip()
     print(line)
     print("-" * len(line))
     for row in rows:
-        print("  ".join(f"{c:<{w}}" for c, w in zip(row, widths)))
+        print("  ".join(f"{c:<{w}}" for c, w in zip(row, widths)).rstrip())
 
 
 def build_parser() -> argparse.ArgumentParser:
