@@ -112,3 +112,17 @@ def test_two_workers_give_the_same_episodes(dataset, tmp_path):
         a, b = DatasetStore(out).read_episode(i), DatasetStore(tmp_path).read_episode(i)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.frames["wrist"], b.frames["wrist"])
+
+
+def test_resume_over_a_corrupted_episode_names_it(dataset, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset[0], copy)
+    bad = DatasetStore(copy).episode_path(0)
+    bad.write_bytes(b"\x89HDF\r\n" + b"\0" * 100)
+    rc = main(["collect", "--task", TASK, "--episodes", "3", "--seed", "5", "--out", str(copy), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and bad.name in err
+    assert DatasetStore(copy).existing_indices() == [0, 1, 2]  # nothing removed

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from halo_policy.data.store import DatasetStore, episode_filename
+from halo_policy.data.store import DatasetError, DatasetStore, episode_filename
 from halo_policy.data.video import write_episode_video
 
 FRAME_EVERY = 8  # frames kept at the memory stride: the policy renders and encodes that often
@@ -122,8 +122,11 @@ def collect(spec: CollectionSpec, progress: bool = True) -> dict[str, Any]:
         if i in results:
             successes.append(results[i]["success"])
         else:
-            with store.open_episode(i) as reader:
-                successes.append(reader.success)
+            try:
+                with store.open_episode(i) as reader:
+                    successes.append(reader.success)
+            except DatasetError as e:
+                raise DatasetError(f"{e}; delete that file and rerun to collect it again") from None
     guesses = [guesses_done[i] for i in range(spec.episodes)]
     summary = {
         "episodes": spec.episodes,
