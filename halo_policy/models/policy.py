@@ -1,0 +1,225 @@
+"""The HALO policy: encoders g_obs and g_act, the memory transformer f, the action head.
+
+Interface (lerobot-like):
+- `forward(batch) -> (loss, metrics)`: parallel over whole episodes, for training.
+- `reset()` clears the memory (every episode start); `predict_action_chunk(obs) -> (B, H, A)` runs
+  one query in closed loop, writing the previous step's observation and the actions executed since
+  into the memory first. Streaming equals the parallel pass (tests/test_policy.py).
+
+Observations arrive as frozen-backbone features (B, C, n_tokens, feature_dim), from the feature
+cache in training and from the live backbone in closed loop; the learned pooling is trained.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from halo_policy.models import batch_keys as K
+from halo_policy.models.attention import attention_names
+from halo_policy.models.transformer import MLP, MemoryTransformer
+
+
+@dataclass
+class PolicyConfig:
+    policy: str = "halo"
+    attention: str = "topk"  # retrieval layers: topk (HALO), full (Standard Transformer), none
+    use_memory: bool = True  # False: the same network with an empty memory (the reactive control)
+    d_model: int = 128
+    n_heads: int = 4
+    n_local_layers: int = 4
+    n_retrieval_layers: int = 2
+    window: int = 24  # entries a local layer sees (8 strides of 3 entries)
+    k: int = 8
+    horizon: int = 32
+    stride: int = 8
+    action_dim: int = 4
+    proprio_dim: int = 8
+    num_cameras: int = 2
+    feature_dim: int = 0  # of the frozen backbone's tokens; set from the cache
+    n_tokens: int = 0
+    text_buckets: int = 8192  # Qwen3 ids hashed into this many learned embeddings
+    max_text_tokens: int = 48
+    dropout: float = 0.1
+
+    def __post_init__(self):
+        if self.attention not in attention_names():
+            raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
+        for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+
+    @property
+    def entries_per_stride(self) -> int:
+        return self.num_cameras + 1
+
+    @property
+    def tokens_per_step(self) -> int:
+        return self.num_cameras + 2  # instruction, cameras, readout
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
+    """Sinusoidal embedding of control-step times (any shape) -> (..., d)."""
+    half = d // 2
+    freqs = torch.exp(-math.log(10_000.0) * torch.arange(half, device=steps.device) / half)
+    angles = steps.float()[..., None] * freqs
+    return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class AttentionPool(nn.Module):
+    """Learned-query attention over a camera's backbone tokens -> one embedding."""
+
+    def __init__(self, feature_dim: int, d: int, n_heads: int, num_queries: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, d))
+        self.queries = nn.Parameter(torch.randn(num_queries, d) * 0.02)
+        self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
+
+    def forward(self, tokens: torch.Tensor, which: int) -> torch.Tensor:
+        lead, (n, c) = tokens.shape[:-2], tokens.shape[-2:]
+        x = self.proj(tokens.reshape(-1, n, c))  # (M, n, d)
+        q = self.queries[which].expand(x.shape[0], 1, -1)
+        y, _ = self.attn(q, x, x, need_weights=False)
+        return y.reshape(*lead, -1)
+
+
+class TextEncoder(nn.Module):
+    """Instruction (or question) token ids -> one token: hashed embeddings, positions, pooling."""
+
+    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int):
+        super().__init__()
+        self.buckets = buckets
+        self.embed = nn.Embedding(buckets, d)
+        self.pos = nn.Parameter(torch.randn(max_tokens, d) * 0.02)
+        self.query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
+
+    def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        B, L = ids.shape
+        x = self.embed(ids % self.buckets) + self.pos[:L]
+        y, _ = self.attn(self.query.expand(B, 1, -1), x, x, key_padding_mask=~mask, need_weights=False)
+        return y[:, 0]
+
+
+class HaloPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        self.config = c = config
+        d, C = c.d_model, c.num_cameras
+        self.pool = AttentionPool(c.feature_dim, d, c.n_heads, num_queries=C)
+        self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
+        self.time_proj = nn.Linear(d, d)
+        self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
+        self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
+        self.readout = nn.Parameter(torch.randn(d) * 0.02)
+        attention = c.attention if c.use_memory else "none"
+        self.backbone = MemoryTransformer(d, c.n_heads, c.n_local_layers, c.n_retrieval_layers, c.window,
+                                          attention, c.k, c.tokens_per_step, c.dropout)
+        self.action_head = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, c.horizon * c.action_dim))
+        # normalisation statistics, fitted on the training data (`set_normalization`), saved with the weights
+        for name, dim in (("action", c.action_dim), ("proprio", c.proprio_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+        self.reset()
+
+    # --- normalisation ---------------------------------------------------------------------------
+    def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std) -> None:
+        for name, value in (("action_mean", action_mean), ("action_std", action_std),
+                            ("proprio_mean", proprio_mean), ("proprio_std", proprio_std)):
+            value = torch.as_tensor(value, dtype=torch.float32)
+            if name.endswith("std"):
+                value = value.clamp_min(1e-3)  # a constant dimension must not blow up
+            getattr(self, name).copy_(value)
+
+    def _norm(self, x, kind):
+        return (x - getattr(self, f"{kind}_mean")) / getattr(self, f"{kind}_std")
+
+    # --- embeddings ------------------------------------------------------------------------------
+    def _time(self, steps):
+        return self.time_proj(time_embedding(steps, self.config.d_model))
+
+    def embed_observations(self, features, proprio, steps):
+        """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d)."""
+        C = self.config.num_cameras
+        cams = torch.stack([self.pool(features[..., i, :, :], i) for i in range(C)], dim=-2)
+        extra = self.proprio_mlp(self._norm(proprio, "proprio")) + self._time(steps)
+        return cams + extra[..., None, :] + self.entry_type[:C]
+
+    def embed_actions(self, actions, steps):
+        """actions (..., stride, A) executed after an observation, steps (...) -> (..., d)."""
+        flat = self._norm(actions, "action").flatten(-2)
+        return self.action_mlp(flat) + self._time(steps) + self.entry_type[-1]
+
+    def step_tokens(self, obs_emb, text_emb, steps):
+        """The query step's tokens: instruction, one per camera, readout -> (..., T, d)."""
+        t = self._time(steps)
+        tokens = torch.cat([(text_emb + t)[..., None, :], obs_emb, (self.readout + t)[..., None, :]], dim=-2)
+        return tokens + self.step_role
+
+    def actions_from(self, readout):
+        c = self.config
+        return self.action_head(readout).unflatten(-1, (c.horizon, c.action_dim))
+
+    # --- training ----------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        c = self.config
+        feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
+        B, Fr = proprio.shape[:2]
+        frame_steps = torch.arange(Fr, device=proprio.device) * c.stride
+        frame_steps = frame_steps.expand(B, Fr)
+        obs_emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
+        act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
+        entries = torch.cat([obs_emb, act_emb[:, :, None]], dim=2).flatten(1, 2)  # (B, F*(C+1), d)
+        valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
+        entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
+        q = batch[K.QUERY_STRIDES]  # (B, Q)
+        text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, d)
+        q_obs = torch.gather(obs_emb, 1, q[:, :, None, None].expand(-1, -1, *obs_emb.shape[2:]))
+        steps = self.step_tokens(q_obs, text_emb[:, None], q * c.stride)  # (B, Q, T, d)
+        out = self.backbone(entries, steps, c.entries_per_stride, q, entry_valid)
+        pred = self.actions_from(out[:, :, -1])  # (B, Q, H, A), normalised
+        target = self._norm(batch[K.TARGET_ACTIONS], "action")
+        mask = batch[K.TARGET_MASK][..., None].float()
+        loss = (F.l1_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * c.action_dim).clamp_min(1)
+        return loss, {"l1": float(loss.detach())}
+
+    # --- closed loop -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Clear the memory: call at every episode start."""
+        self.state = None
+        self._pending_obs = None  # the last query's observation embeddings, written at the next query
+        self._step = 0
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict) -> torch.Tensor:
+        """One query. obs: features (B, C, n, f), proprio (B, P), text/text_mask (B, L), and
+        actions_since (B, stride, A), the actions executed since the previous query (ignored at the
+        first). Returns (B, horizon, A) actions in the env's units."""
+        c = self.config
+        if self.state is None:
+            self.state = self.backbone.new_state()
+        B = obs[K.PROPRIO].shape[0]
+        if self._pending_obs is not None and c.use_memory:
+            prev = torch.full((B,), self._step - c.stride, device=obs[K.PROPRIO].device)
+            act = self.embed_actions(obs[K.ACTIONS_SINCE], prev)
+            entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
+            self.state = self.backbone.append_entries(self.state, entries)
+        steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
+        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
+        text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
+        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps))
+        self._pending_obs = obs_emb
+        self._step += c.stride
+        pred = self.actions_from(out[:, -1])
+        return pred * self.action_std + self.action_mean

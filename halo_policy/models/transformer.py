@@ -1,0 +1,198 @@
+"""The policy backbone f: local-attention layers, then retrieval layers over the whole memory.
+
+Two streams of tokens:
+
+- memory entries (B, N, D), three per memory stride (one per camera, one for the actions), in time
+  order. Local layers let each entry attend to the `window` entries before it (causal): that is all
+  an entry ever sees, so its representations can be computed once, when it is written, and cached.
+- the query step's own tokens (B, Q, T, D) for Q query strides (instruction, one per camera, a
+  readout). In local layers they attend to their own T tokens and the last `window` entries before
+  their stride; in retrieval layers to their own tokens and, through the chosen attention
+  variant (`topk`, `full`, `none`), to every entry before their stride.
+
+`forward` runs both streams in parallel over whole episodes (training); `StreamingState` plus
+`append_entries` / `query` do the same step by step (closed loop), with equal results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from halo_policy.models.attention import build_attention
+
+
+class MLP(nn.Sequential):
+    def __init__(self, d: int, hidden: int, dropout: float = 0.0):
+        super().__init__(nn.Linear(d, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, d))
+
+
+class LocalLayer(nn.Module):
+    """Pre-norm block: windowed causal attention over entries; step tokens look at the recent ones."""
+
+    def __init__(self, d: int, n_heads: int, window: int, dropout: float):
+        super().__init__()
+        self.h, self.dh, self.window = n_heads, d // n_heads, window
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out = nn.Linear(d, d)
+        self.mlp = MLP(d, 4 * d, dropout)
+        self.dropout = dropout
+
+    def _heads(self, x):  # (B, L, D) -> (B, H, L, dh)
+        B, L, _ = x.shape
+        return x.view(B, L, self.h, self.dh).transpose(1, 2)
+
+    def qkv_of(self, x):
+        q, k, v = self.qkv(self.norm1(x)).chunk(3, dim=-1)
+        return self._heads(q), self._heads(k), self._heads(v)
+
+    def _attend(self, x, q, k, v, mask):
+        B, L, D = x.shape
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        x = x + self.out(y.transpose(1, 2).reshape(B, L, D))
+        return x + self.mlp(self.norm2(x))
+
+    def entries(self, x, past_k=None, past_v=None):
+        """New entries x (B, n, D) after `past` cached ones (B, H, P, dh): returns (x, k, v)."""
+        q, k, v = self.qkv_of(x)
+        P = 0 if past_k is None else past_k.shape[2]
+        if P:
+            k_all, v_all = torch.cat([past_k, k], dim=2), torch.cat([past_v, v], dim=2)
+        else:
+            k_all, v_all = k, v
+        n = x.shape[1]
+        i = torch.arange(n, device=x.device)[:, None] + P  # absolute index of each new entry
+        j = torch.arange(P + n, device=x.device)[None, :]
+        mask = (j <= i) & (j > i - self.window)
+        return self._attend(x, q, k_all, v_all, mask), k, v
+
+
+class RetrievalLayer(nn.Module):
+    """Pre-norm block: step tokens retrieve from all past entries (top-k, full or none)."""
+
+    def __init__(self, d: int, n_heads: int, attention: str, k: int, dropout: float):
+        super().__init__()
+        self.norm_q, self.norm_mem, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn = build_attention(attention, d_model=d, n_heads=n_heads, k=k, dropout=dropout)
+        self.mlp = MLP(d, 4 * d, dropout)
+
+    def memory_kv(self, entries):
+        return self.attn.memory_kv(self.norm_mem(entries))
+
+    def forward(self, x, own_mask, mem_k, mem_v, memory_mask):
+        x = x + self.attn(self.norm_q(x), own_mask, mem_k, mem_v, memory_mask)
+        return x + self.mlp(self.norm2(x))
+
+
+@dataclass
+class StreamingState:
+    """The memory as explicit state: per local layer the last `window` keys/values; per retrieval
+    layer the keys/values of every entry so far; entry times for the views."""
+
+    local_k: list = field(default_factory=list)
+    local_v: list = field(default_factory=list)
+    retrieval_k: list = field(default_factory=list)
+    retrieval_v: list = field(default_factory=list)
+    num_entries: int = 0
+
+    @property
+    def empty(self) -> bool:
+        return self.num_entries == 0
+
+
+class MemoryTransformer(nn.Module):
+    def __init__(self, d: int, n_heads: int, n_local: int, n_retrieval: int, window: int, attention: str,
+                 k: int, tokens_per_step: int, dropout: float = 0.0):
+        super().__init__()
+        self.window, self.T = window, tokens_per_step
+        self.local = nn.ModuleList(LocalLayer(d, n_heads, window, dropout) for _ in range(n_local))
+        self.retrieval = nn.ModuleList(RetrievalLayer(d, n_heads, attention, k, dropout) for _ in range(n_retrieval))
+        self.norm_out = nn.LayerNorm(d)
+
+    # --- parallel (training) ---------------------------------------------------------------------
+    def forward(self, entries, steps, entries_per_stride: int, query_strides, entry_valid=None):
+        """entries (B, N, D); steps (B, Q, T, D) the tokens of query strides `query_strides` (B, Q).
+
+        A query at stride s sees entries of strides < s, i.e. indices < s * entries_per_stride.
+        Returns the step tokens after the last layer, (B, Q, T, D).
+        """
+        B, Q, T, D = steps.shape
+        N = entries.shape[1]
+        idx = torch.arange(N, device=entries.device)
+        limit = (query_strides * entries_per_stride)[:, :, None]  # (B, Q, 1): entries before the stride
+        past = idx[None, None, :] < limit  # (B, Q, N)
+        if entry_valid is not None:
+            past = past & entry_valid[:, None, :]
+        recent = past & (idx[None, None, :] >= limit - self.window)
+        expand = lambda m: m[:, :, None, :].expand(B, Q, T, N).reshape(B, 1, Q * T, N)  # noqa: E731
+        x = steps.reshape(B, Q * T, D)
+        for layer in self.local:
+            entries_next, k, v = layer.entries(entries)
+            x = self._local_steps(layer, x, k, v, expand(recent), T)
+            entries = entries_next
+        own = torch.block_diag(*[torch.ones(T, T, dtype=torch.bool, device=x.device)] * Q)
+        mem_mask = expand(past)[:, 0]  # (B, Q*T, N)
+        for layer in self.retrieval:
+            mk, mv = layer.memory_kv(entries)
+            x = layer(x, own, mk, mv, mem_mask)
+        return self.norm_out(x).view(B, Q, T, D)
+
+    @staticmethod
+    def _local_steps(layer, x, k, v, mask, T):
+        """Step tokens of Q strides (B, Q*T, D): each sees its recent entries and its own T tokens."""
+        q, k_own, v_own = layer.qkv_of(x)
+        B, L, _ = x.shape
+        own = torch.block_diag(*[torch.ones(T, T, dtype=torch.bool, device=x.device)] * (L // T))
+        full_mask = torch.cat([mask, own.expand(B, 1, L, L)], dim=-1)
+        return layer._attend(x, q, torch.cat([k, k_own], dim=2), torch.cat([v, v_own], dim=2), full_mask)
+
+    # --- streaming (closed loop) -----------------------------------------------------------------
+    def new_state(self) -> StreamingState:
+        return StreamingState()
+
+    def append_entries(self, state: StreamingState, entries: torch.Tensor) -> StreamingState:
+        """Write new entries (B, n, D) into the memory; returns the updated state."""
+        x = entries
+        lk, lv = [], []
+        for i, layer in enumerate(self.local):
+            past_k = state.local_k[i] if state.local_k else None
+            past_v = state.local_v[i] if state.local_v else None
+            x, k, v = layer.entries(x, past_k, past_v)
+            k_all = k if past_k is None else torch.cat([past_k, k], dim=2)
+            v_all = v if past_v is None else torch.cat([past_v, v], dim=2)
+            lk.append(k_all[:, :, -self.window:])
+            lv.append(v_all[:, :, -self.window:])
+        rk, rv = [], []
+        for i, layer in enumerate(self.retrieval):
+            k, v = layer.memory_kv(x)
+            if state.retrieval_k:
+                k, v = torch.cat([state.retrieval_k[i], k], dim=2), torch.cat([state.retrieval_v[i], v], dim=2)
+            rk.append(k)
+            rv.append(v)
+        return StreamingState(lk, lv, rk, rv, state.num_entries + entries.shape[1])
+
+    def query(self, state: StreamingState, steps: torch.Tensor) -> torch.Tensor:
+        """The tokens (B, T, D) of the current step, given everything written so far -> (B, T, D)."""
+        B, T, D = steps.shape
+        x = steps
+        own = torch.ones(T, T, dtype=torch.bool, device=x.device)
+        for i, layer in enumerate(self.local):
+            q, k_own, v_own = layer.qkv_of(x)
+            if state.empty:
+                x = layer._attend(x, q, k_own, v_own, own)
+            else:
+                k = torch.cat([state.local_k[i], k_own], dim=2)
+                v = torch.cat([state.local_v[i], v_own], dim=2)
+                x = layer._attend(x, q, k, v, None)  # the cache holds exactly the visible window
+        for i, layer in enumerate(self.retrieval):
+            if state.empty:
+                x = layer(x, own, None, None, None)
+            else:
+                n = state.num_entries
+                mask = torch.ones(1, T, n, dtype=torch.bool, device=x.device)
+                x = layer(x, own, state.retrieval_k[i], state.retrieval_v[i], mask)
+        return self.norm_out(x)

@@ -1,0 +1,138 @@
+"""The policy network: streaming equals parallel, top-k forward and straight-through backward."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from halo_policy.models import batch_keys as K
+from halo_policy.models.attention import TopKAttention, build_attention
+from halo_policy.models.policy import HaloPolicy, PolicyConfig
+
+C, N_TOK, FEAT, STRIDE, A, P = 2, 4, 16, 8, 4, 8
+
+
+def tiny_config(**kw) -> PolicyConfig:
+    base = dict(d_model=32, n_heads=4, n_local_layers=2, n_retrieval_layers=2, window=6, k=3, horizon=5,
+                feature_dim=FEAT, n_tokens=N_TOK, dropout=0.0, text_buckets=64)
+    return PolicyConfig(**(base | kw))
+
+
+def random_episode_batch(B=2, F_=9, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    valid = torch.ones(B, F_, dtype=torch.bool)
+    valid[1, F_ - 2:] = False  # a shorter second episode
+    return {
+        K.FEATURES: torch.randn(B, F_, C, N_TOK, FEAT, generator=g),
+        K.PROPRIO: torch.randn(B, F_, P, generator=g),
+        K.STRIDE_ACTIONS: torch.randn(B, F_, STRIDE, A, generator=g),
+        K.FRAME_VALID: valid,
+        K.TEXT: torch.randint(0, 1000, (B, 7), generator=g),
+        K.TEXT_MASK: torch.ones(B, 7, dtype=torch.bool),
+        K.QUERY_STRIDES: torch.arange(F_).expand(B, F_).clone(),
+        K.TARGET_ACTIONS: torch.randn(B, F_, 5, A, generator=g),
+        K.TARGET_MASK: valid[:, :, None].expand(B, F_, 5).clone(),
+    }
+
+
+def parallel_readouts(policy, batch):
+    """The action chunks the parallel pass predicts at every query stride (env units)."""
+    outs = {}
+
+    def hook(module, args, out):
+        outs["pred"] = out
+
+    h = policy.action_head.register_forward_hook(hook)
+    policy(batch)
+    h.remove()
+    c = policy.config
+    return outs["pred"].unflatten(-1, (c.horizon, c.action_dim)) * policy.action_std + policy.action_mean
+
+
+@pytest.mark.parametrize("attention", ["topk", "full", "none"])
+def test_streaming_equals_parallel(attention):
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(attention=attention)).eval()
+    policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
+    batch = random_episode_batch()
+    with torch.no_grad():
+        parallel = parallel_readouts(policy, batch)  # (B, F, H, A)
+    b = 0  # stream the first episode step by step
+    policy.reset()
+    for s in range(batch[K.PROPRIO].shape[1]):
+        obs = {K.FEATURES: batch[K.FEATURES][b:b + 1, s], K.PROPRIO: batch[K.PROPRIO][b:b + 1, s],
+               K.TEXT: batch[K.TEXT][b:b + 1], K.TEXT_MASK: batch[K.TEXT_MASK][b:b + 1],
+               K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][b:b + 1, s - 1] if s else None}
+        chunk = policy.predict_action_chunk(obs)
+        torch.testing.assert_close(chunk[0], parallel[b, s], atol=2e-5, rtol=1e-4)
+    assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * 3
+
+
+def test_memory_changes_the_prediction_and_no_memory_ignores_it():
+    torch.manual_seed(0)
+    batch = random_episode_batch()
+    other = {**batch, K.FEATURES: batch[K.FEATURES].clone()}
+    other[K.FEATURES][:, :3] = torch.randn_like(other[K.FEATURES][:, :3])  # change only early frames
+    for use_memory, should_differ in ((True, True), (False, False)):
+        policy = HaloPolicy(tiny_config(use_memory=use_memory)).eval()
+        with torch.no_grad():
+            a, b = parallel_readouts(policy, batch), parallel_readouts(policy, other)
+        late = slice(6, 9)  # queries long after the change: only memory carries it
+        assert (not torch.allclose(a[:, late], b[:, late], atol=1e-6)) == should_differ
+
+
+def topk_inputs(seed=0, Lq=3, N=10, d=16, heads=2):
+    g = torch.Generator().manual_seed(seed)
+    attn = build_attention("topk", d_model=d, n_heads=heads, k=3)
+    x = torch.randn(1, Lq, d, generator=g)
+    mem = torch.randn(1, N, d, generator=g, requires_grad=True)
+    return attn, x, mem
+
+
+def test_topk_forward_equals_attention_restricted_to_the_top_k():
+    attn, x, mem = topk_inputs()
+    own = torch.ones(3, 3, dtype=torch.bool)
+    visible = torch.ones(1, 3, 10, dtype=torch.bool)
+    mk, mv = attn.memory_kv(mem)
+    out = attn(x, own, mk, mv, visible)
+    # reference: per head, keep only the 3 most cosine-similar entries, then ordinary softmax
+    q = attn.split(attn.q(x))
+    ko, vo = attn.memory_kv(x)
+    scale = attn.log_scale.exp()
+    sims = torch.einsum("bhqd,bhkd->bhqk", F.normalize(q, dim=-1), F.normalize(mk, dim=-1))
+    top = sims.topk(3, dim=-1).indices
+    ref = []
+    for h in range(2):
+        rows = []
+        for i in range(3):
+            keys = torch.cat([mk[0, h, top[0, h, i]], ko[0, h]])
+            vals = torch.cat([mv[0, h, top[0, h, i]], vo[0, h]])
+            w = (F.normalize(q[0, h, i], dim=-1) @ F.normalize(keys, dim=-1).T * scale[h, 0, 0]).softmax(-1)
+            rows.append(w @ vals)
+        ref.append(torch.stack(rows))
+    ref = torch.stack(ref)[None].transpose(1, 2).reshape(1, 3, -1)
+    torch.testing.assert_close(out, attn.out(ref), atol=1e-5, rtol=1e-5)
+
+
+def test_topk_keys_outside_the_selection_receive_gradient():
+    attn, x, mem = topk_inputs()
+    own = torch.ones(3, 3, dtype=torch.bool)
+    visible = torch.ones(1, 3, 10, dtype=torch.bool)
+    mk, mv = attn.memory_kv(mem)
+    mk.retain_grad()
+    attn(x, own, mk, mv, visible).square().sum().backward()
+    q = attn.split(attn.q(x))
+    chosen = torch.zeros(1, 2, 10, dtype=torch.bool)
+    idx = TopKAttention.selected_entries(attn, q, mk, visible)  # (1, H, Lq, k)
+    for h in range(2):
+        chosen[0, h, idx[0, h].flatten()] = True
+    outside = ~chosen
+    assert outside.any()
+    grad_norm = mk.grad.norm(dim=-1)  # (1, H, N)
+    assert (grad_norm[outside] > 0).all(), "straight-through: every visible key must get gradient"
+
+
+def test_unknown_attention_name_is_refused():
+    with pytest.raises(ValueError, match="window_of_doom"):
+        tiny_config(attention="window_of_doom")
