@@ -1,0 +1,44 @@
+"""Policies by name: each is a PolicyConfig recipe on the shared network (no copied training loops).
+
+`halo`: top-k retrieval (the paper's method); `standard_transformer`: full attention over the
+memory (the paper's Standard Transformer); `no_memory`: the same network with an empty memory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from halo_policy.models.policy import PolicyConfig
+
+_POLICIES: dict[str, dict] = {}
+
+# model size per preset; `paper` follows the paper's depth (4 local + 2 retrieval layers, 4 heads)
+PRESET_SIZES = {"quick": dict(d_model=128), "paper": dict(d_model=256)}
+
+
+def register_policy(name: str, **recipe) -> None:
+    if name in _POLICIES:
+        raise ValueError(f"policy {name!r} is already registered")
+    _POLICIES[name] = recipe
+
+
+def policy_names() -> list[str]:
+    return list(_POLICIES)
+
+
+def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig:
+    """The resolved config of policy `name` on `preset`; overrides name PolicyConfig fields."""
+    if name not in _POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(_POLICIES)}")
+    if preset not in PRESET_SIZES:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESET_SIZES)}")
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    unknown = set(overrides) - fields
+    if unknown:
+        raise ValueError(f"unknown policy option(s) {sorted(unknown)}")
+    return PolicyConfig(policy=name, **(PRESET_SIZES[preset] | _POLICIES[name] | overrides))
+
+
+register_policy("halo", attention="topk", use_memory=True)
+register_policy("standard_transformer", attention="full", use_memory=True)
+register_policy("no_memory", attention="none", use_memory=False)

@@ -1,0 +1,91 @@
+"""Run directories: the resolved config as JSON, weights as safetensors, trainer state; all atomic.
+
+    RUN/config.json          {"policy": PolicyConfig, "train": TrainConfig, "data": {...}, "format_version"}
+    RUN/model.safetensors    the best weights so far (by validation loss): what `halo eval` loads
+    RUN/last.safetensors     the latest weights
+    RUN/trainer_state.pt     optimiser, scheduler, step, epoch, RNG states, early-stopping record
+    RUN/tb/                  TensorBoard logs
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+FORMAT_VERSION = 1
+CONFIG, BEST, LAST, STATE = "config.json", "model.safetensors", "last.safetensors", "trainer_state.pt"
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_config(run: Path, config: dict[str, Any]) -> None:
+    run.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(config | {"format_version": FORMAT_VERSION}, indent=2, default=str) + "\n"
+    _atomic(run / CONFIG, lambda p: p.write_text(text))
+
+
+def read_config(run: Path) -> dict[str, Any]:
+    path = Path(run) / CONFIG
+    if not path.is_file():
+        raise CheckpointError(f"{run} is not a training run: {path} is missing")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path} is not valid JSON: {e}") from None
+
+
+def save_weights(path: Path, model: torch.nn.Module) -> None:
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    _atomic(path, lambda p: save_file(state, str(p)))
+
+
+def load_weights(path: Path, model: torch.nn.Module) -> None:
+    if not path.is_file():
+        raise CheckpointError(f"no weights at {path}")
+    try:
+        state = load_file(str(path))
+    except Exception as e:  # safetensors raises several types for a damaged file
+        raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path} does not fit this policy: missing {sorted(missing)[:4]}, "
+                              f"unexpected {sorted(unexpected)[:4]}")
+
+
+def save_trainer_state(path: Path, state: dict[str, Any]) -> None:
+    _atomic(path, lambda p: torch.save(state, p))
+
+
+def load_trainer_state(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise CheckpointError(f"cannot resume: {path} is missing")
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | None = None):
+    """(policy in eval mode, run config) from a run directory."""
+    from halo_policy.models.policy import HaloPolicy, PolicyConfig
+
+    run = Path(run)
+    config = read_config(run)
+    policy_cfg = PolicyConfig(**config["policy"])
+    if expect_policy is not None and policy_cfg.policy != expect_policy:
+        raise CheckpointError(f"{run} holds a {policy_cfg.policy!r} policy, not {expect_policy!r}")
+    policy = HaloPolicy(policy_cfg)
+    load_weights(run / which, policy)
+    return policy.eval(), config
