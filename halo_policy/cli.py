@@ -55,6 +55,48 @@ def _cmd_data_validate(args) -> None:
         sys.exit(1)
 
 
+def _cmd_encode(args) -> None:
+    from halo_policy.data.feature_cache import encode_dataset, format_encode_summary
+
+    _require_dataset(args.data)
+    summary = encode_dataset(args.data, backbone=args.backbone, weights=args.weights, batch_size=args.batch_size,
+                             progress=not args.no_progress)
+    print(format_encode_summary(summary))
+
+
+def _cmd_train(args) -> None:
+    from halo_policy.train.loop import TrainSpec, train
+
+    _require_dataset(args.data)
+    overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
+                                   ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
+    policy_overrides = {"k": args.k} if args.k is not None else {}
+    spec = TrainSpec(data=Path(args.data), out=Path(args.out), policy=args.policy, preset=args.preset,
+                     backbone=args.backbone, backbone_weights=args.weights, resume=args.resume,
+                     progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides)
+    result = train(spec)
+    from halo_policy.train.loop import _dist_info
+
+    if _dist_info()[0] == 0:
+        _print_table(("run", "policy", "epochs", "steps", "best val l1", "best epoch", "minutes", "stop"),
+                     [(args.out, args.policy, str(result["epochs"]), str(result["steps"]),
+                       f"{result['best_val_l1']:.4f}", str(result["best_epoch"]),
+                       f"{result['train_seconds'] / 60:.1f}", result["stop"])])
+        _write_json(Path(args.out) / "train_summary.json", result)
+
+
+def _cmd_eval(args) -> None:
+    from halo_policy.eval.metrics import format_summary as format_eval
+    from halo_policy.eval.runner import evaluate
+
+    result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
+                      video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
+                      progress=not args.no_progress)
+    print(format_eval(result))
+    _write_json(args.out, result)
+    print(f"written to {args.out}")
+
+
 def _cmd_run(args) -> None:
     """The main job. For now: collect demonstrations for every task and summarise them."""
     from halo_policy.data import dataset_summary
@@ -128,6 +170,40 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("dir")
     v.add_argument("--deep", action="store_true", help="also decompress every array")
     v.set_defaults(fn=_cmd_data_validate)
+
+    e = sub.add_parser("encode", help="cache the frozen backbone's features of a dataset's frames")
+    e.add_argument("--data", required=True)
+    e.add_argument("--backbone", default="efficientnet_lite0")
+    e.add_argument("--weights", default=None, help="local weights file for timm:/torchvision: backbones")
+    e.add_argument("--batch-size", type=int, default=128)
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(fn=_cmd_encode)
+
+    t = sub.add_parser("train", help="train a policy on a dataset's feature cache")
+    t.add_argument("--data", required=True)
+    t.add_argument("--policy", default="halo")
+    t.add_argument("--preset", default="quick", choices=PRESETS)
+    t.add_argument("--out", required=True)
+    t.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--max-minutes", type=float)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--k", type=int, help="top-k of the retrieval layers (halo)")
+    t.add_argument("--backbone", default="efficientnet_lite0")
+    t.add_argument("--weights", default=None)
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(fn=_cmd_train)
+
+    ev = sub.add_parser("eval", help="closed-loop evaluation of a trained run")
+    ev.add_argument("--run", required=True)
+    ev.add_argument("--task", default=None, help="defaults to the run's task")
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--out", required=True, help="results JSON")
+    ev.add_argument("--video", action="store_true")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(fn=_cmd_eval)
 
     r = sub.add_parser("run", help="the main job on a preset (for now: demonstrations for every task)")
     r.add_argument("--preset", default="quick", choices=PRESETS)

@@ -51,7 +51,7 @@ class MemoryAttention(nn.Module):
     name = ""
 
     def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
-        super().__init__()
+        super().__init__()  # `dropout` applies to the output projection: weight dropout was slow on CPU
         if d_model % n_heads:
             raise ValueError(f"d_model {d_model} must be divisible by n_heads {n_heads}")
         self.h, self.dh, self.k = n_heads, d_model // n_heads, k
@@ -79,11 +79,10 @@ class MemoryAttention(nn.Module):
         else:
             y = self.attend(q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask)
         y = y.transpose(1, 2).reshape(B, Lq, D)
-        return self.out(y)
+        return F.dropout(self.out(y), self.dropout, self.training)
 
     def _dense(self, q, k, v, mask):
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
-                                              dropout_p=self.dropout if self.training else 0.0)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
     def attend_own(self, q, k_own, v_own, own_mask):
         """Attention over the step's own tokens alone (an empty memory)."""
@@ -130,7 +129,7 @@ class TopKAttention(MemoryAttention):
     def attend_own(self, q, k_own, v_own, own_mask):
         # the same cosine logits as with a memory, so an empty memory is just a memory with no entries
         weights = self.logits(q, k_own).masked_fill(~own_mask, NEG).softmax(dim=-1)
-        return F.dropout(weights, self.dropout, self.training) @ v_own
+        return weights @ v_own
 
     def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
         B = q.shape[0]
@@ -148,7 +147,6 @@ class TopKAttention(MemoryAttention):
             weights = hard.detach() + soft - soft.detach()  # value of hard, gradient of soft
         else:
             weights = hard
-        weights = F.dropout(weights, self.dropout, self.training)
         v = torch.cat([mem_v, v_own], dim=2)
         return weights @ v
 

@@ -13,7 +13,8 @@ from halo_policy.models.policy import PolicyConfig
 _POLICIES: dict[str, dict] = {}
 
 # model size per preset; `paper` follows the paper's depth (4 local + 2 retrieval layers, 4 heads)
-PRESET_SIZES = {"quick": dict(d_model=128), "paper": dict(d_model=256)}
+# quick: no dropout (bernoulli sampling cost ~25% of a CPU step); paper: 0.1
+PRESET_SIZES = {"quick": dict(d_model=128, dropout=0.0), "paper": dict(d_model=256, dropout=0.1)}
 
 
 def register_policy(name: str, **recipe) -> None:

@@ -52,7 +52,8 @@ class LocalLayer(nn.Module):
 
     def _attend(self, x, q, k, v, mask):
         B, L, D = x.shape
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        # no dropout on attention weights: on CPU it forces the slow path and cost a third of a step
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         x = x + self.out(y.transpose(1, 2).reshape(B, L, D))
         return x + self.mlp(self.norm2(x))
 

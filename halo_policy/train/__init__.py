@@ -1,0 +1,1 @@
+"""Training: the feature-cache dataset, the co-training loop, checkpoints, distributed."""

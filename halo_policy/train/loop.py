@@ -1,0 +1,251 @@
+"""One training entry point for every policy: `train(TrainSpec)`; the update step is `train_step`.
+
+Reads the dataset's feature cache (never runs the backbone over the memory), splits by episode,
+fits normalisation, then AdamW with linear warm-up and cosine decay, validation every epoch, early
+stopping, TensorBoard, atomic checkpoints every epoch, and `resume=True` to continue a killed run
+exactly (weights, optimiser, scheduler, RNG streams, early-stopping record).
+
+Under `torchrun --nproc_per_node=N` the same entry point trains with DDP (gloo on CPU, nccl on GPU):
+each rank draws its own batches; rank 0 validates, logs and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from halo_policy.train import checkpoint as ckpt
+from halo_policy.train.dataset import load_episodes, make_batch, normalization_stats, split_episodes
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 5e-4
+    batch_size: int = 32
+    weight_decay: float = 0.01
+    warmup_epochs: int = 2
+    epochs: int = 200
+    early_stop_epochs: int = 50
+    queries_per_episode: int = 64  # query strides sampled per episode in a batch
+    proprio_noise: float = 0.005
+    val_fraction: float = 0.1
+    grad_clip: float = 1.0
+    max_minutes: float = 0.0  # > 0: stop after this much training time (checkpointed like the end)
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("lr", "batch_size", "epochs", "queries_per_episode"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+
+
+# quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table
+TRAIN_PRESETS = {
+    "quick": TrainConfig(batch_size=16, epochs=300, warmup_epochs=10, early_stop_epochs=60,
+                         queries_per_episode=24, max_minutes=20.0),
+    "paper": TrainConfig(),
+}
+
+
+@dataclass
+class TrainSpec:
+    data: Path
+    out: Path
+    policy: str = "halo"
+    preset: str = "quick"
+    backbone: str = "efficientnet_lite0"
+    backbone_weights: str | None = None
+    resume: bool = False
+    progress: bool = True
+    train_overrides: dict = field(default_factory=dict)
+    policy_overrides: dict = field(default_factory=dict)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def setup_distributed() -> tuple[int, int]:
+    """Join the process group when started by torchrun (RANK/WORLD_SIZE set); else single process."""
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return _dist_info()
+
+
+def _lr_factor(step: int, warmup: int, total: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def train_step(model, batch, optimizer, scheduler, grad_clip: float) -> dict:
+    model.train()
+    loss, metrics = model(batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+    optimizer.step()
+    scheduler.step()
+    return metrics
+
+
+@torch.no_grad()
+def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
+    """Mean validation loss on fixed query strides (the same every epoch: comparable numbers)."""
+    model.eval()
+    rng = np.random.default_rng(seed)
+    losses = []
+    for i in range(0, len(episodes), cfg.batch_size):
+        batch = make_batch(episodes[i:i + cfg.batch_size], rng, policy_cfg.stride, policy_cfg.horizon,
+                           cfg.queries_per_episode)
+        losses.append(float(model(batch)[0]))
+    return float(np.mean(losses)) if losses else float("nan")
+
+
+def train(spec: TrainSpec) -> dict:
+    from halo_policy.data.feature_cache import build_cache
+    from halo_policy.models.policy import HaloPolicy
+    from halo_policy.models.registry import policy_config
+    from halo_policy.models.vision import build_backbone
+
+    rank, world = setup_distributed()
+    if spec.preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown preset {spec.preset!r}; choose one of {', '.join(TRAIN_PRESETS)}")
+    out = Path(spec.out)
+    if spec.resume:
+        saved = ckpt.read_config(out)
+        cfg = TrainConfig(**saved["train"])
+        policy_cfg_dict = saved["policy"]
+        if saved["data"]["dir"] != str(Path(spec.data).resolve()):
+            raise ValueError(f"--resume: {out} was trained on {saved['data']['dir']}, not {spec.data}")
+    else:
+        if (out / ckpt.STATE).exists():
+            raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+        base = TRAIN_PRESETS[spec.preset]
+        cfg = TrainConfig(**(asdict(base) | spec.train_overrides))
+
+    # data: the frozen backbone runs once over the stored frames (or not at all when cached)
+    backbone = build_backbone(spec.backbone, spec.backbone_weights)
+    from halo_policy.data.store import DatasetStore
+
+    manifest = DatasetStore(spec.data).read_manifest()
+    image_size = int(manifest.get("image_size", 64))
+    cache = build_cache(spec.data, backbone, progress=spec.progress and rank == 0)
+    if spec.resume:
+        from halo_policy.models.policy import PolicyConfig
+
+        policy_cfg = PolicyConfig(**policy_cfg_dict)
+    else:
+        policy_cfg = policy_config(spec.policy, spec.preset, feature_dim=cache.feature_dim,
+                                   n_tokens=cache.n_tokens, **spec.policy_overrides)
+    episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens)
+    train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+
+    torch.manual_seed(cfg.seed)
+    model = HaloPolicy(policy_cfg)
+    model.set_normalization(**normalization_stats(train_eps))
+    steps_per_epoch = max(1, math.ceil(len(train_eps) / (cfg.batch_size * world)))
+    total_steps = steps_per_epoch * cfg.epochs
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: _lr_factor(s, cfg.warmup_epochs * steps_per_epoch, total_steps))
+    state = {"epoch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "train_seconds": 0.0,
+             "rng": np.random.default_rng([cfg.seed, rank]).bit_generator.state}
+    if spec.resume:
+        saved_state = ckpt.load_trainer_state(out / ckpt.STATE)
+        ckpt.load_weights(out / ckpt.LAST, model)
+        optimizer.load_state_dict(saved_state["optimizer"])
+        scheduler.load_state_dict(saved_state["scheduler"])
+        torch.set_rng_state(saved_state["torch_rng"])
+        state = saved_state["loop"]
+        if world > 1:
+            state["rng"] = saved_state["rank_rngs"][rank]
+    train_model = model
+    if world > 1:
+        train_model = torch.nn.parallel.DistributedDataParallel(model)
+
+    if rank == 0 and not spec.resume:
+        ckpt.write_config(out, {
+            "policy": policy_cfg.to_dict(), "train": asdict(cfg),
+            "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
+                     "preset": manifest.get("preset"), "image_size": image_size,
+                     "backbone": {"name": spec.backbone, "weights": spec.backbone_weights,
+                                  "identity": cache.identity},
+                     "train_seeds": [int(manifest.get("seed", 0)),
+                                     int(manifest.get("seed", 0)) + int(manifest.get("episodes", len(episodes)))],
+                     "train_episodes": [e.index for e in train_eps], "val_episodes": [e.index for e in val_eps]},
+        })
+    writer = _tensorboard(out) if rank == 0 else None
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state["rng"]
+    started = time.perf_counter() - state["train_seconds"]
+    bar = tqdm(total=cfg.epochs, initial=state["epoch"], desc=f"train {policy_cfg.policy}", unit="epoch",
+               disable=not (spec.progress and rank == 0))
+    stop_reason = "epochs"
+    while state["epoch"] < cfg.epochs:
+        for _ in range(steps_per_epoch):
+            idx = rng.choice(len(train_eps), size=min(cfg.batch_size, len(train_eps)), replace=False)
+            batch = make_batch([train_eps[i] for i in idx], rng, policy_cfg.stride, policy_cfg.horizon,
+                               cfg.queries_per_episode, cfg.proprio_noise)
+            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip)
+            state["step"] += 1
+            if writer:
+                writer.add_scalar("train/l1", metrics["l1"], state["step"])
+                writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
+        state["epoch"] += 1
+        state["train_seconds"] = time.perf_counter() - started
+        state["rng"] = rng.bit_generator.state
+        if rank == 0:
+            val = validate(model, val_eps, cfg, policy_cfg, cfg.seed) if val_eps else metrics["l1"]
+            writer.add_scalar("val/l1", val, state["step"])
+            if val < state["best_val"]:
+                state["best_val"], state["best_epoch"] = val, state["epoch"]
+                ckpt.save_weights(out / ckpt.BEST, model)
+            bar.set_postfix(train=f"{metrics['l1']:.4f}", val=f"{val:.4f}", best=state["best_epoch"])
+        _checkpoint(out, model, optimizer, scheduler, state, rank, world)
+        bar.update()
+        if state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
+            stop_reason = "early_stop"
+            break
+        if cfg.max_minutes and state["train_seconds"] > cfg.max_minutes * 60:
+            stop_reason = "time_budget"
+            break
+    bar.close()
+    if writer:
+        writer.close()
+    return {"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
+            "best_epoch": state["best_epoch"], "train_seconds": state["train_seconds"], "stop": stop_reason,
+            "train_episodes": len(train_eps), "val_episodes": len(val_eps), "world_size": world,
+            "params": sum(p.numel() for p in model.parameters())}
+
+
+def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
+    rank_rngs = None
+    if world > 1:  # each rank's batch stream, so a resumed DDP run draws the same batches
+        rank_rngs = [None] * world
+        dist.all_gather_object(rank_rngs, state["rng"])
+    if rank != 0:
+        return
+    ckpt.save_weights(out / ckpt.LAST, model)
+    ckpt.save_trainer_state(out / ckpt.STATE, {
+        "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+        "torch_rng": torch.get_rng_state(), "loop": dict(state), "rank_rngs": rank_rngs})
+
+
+def _tensorboard(out: Path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(out / "tb"))
