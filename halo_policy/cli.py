@@ -70,7 +70,9 @@ def _cmd_train(args) -> None:
     _require_dataset(args.data)
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                    ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
-    policy_overrides = {"k": args.k} if args.k is not None else {}
+    policy_overrides = _parse_options(args.policy_option)
+    if args.k is not None:
+        policy_overrides["k"] = args.k
     spec = TrainSpec(data=Path(args.data), out=Path(args.out), policy=args.policy, preset=args.preset,
                      backbone=args.backbone, backbone_weights=args.weights, resume=args.resume,
                      progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides)
@@ -121,6 +123,20 @@ def _cmd_run(args) -> None:
 
 
 # --- helpers ----------------------------------------------------------------------------------
+def _parse_options(items: list[str]) -> dict:
+    """`KEY=VALUE` pairs; values parsed as JSON where they can be (numbers, booleans)."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def _require_dataset(directory: str) -> None:
     if not Path(directory).is_dir():
         raise ValueError(f"dataset directory {directory!r} does not exist")
@@ -190,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--seed", type=int)
     t.add_argument("--k", type=int, help="top-k of the retrieval layers (halo)")
+    t.add_argument("--policy-option", action="append", metavar="KEY=VALUE",
+                   help="override a PolicyConfig field, e.g. d_model=64 (repeatable)")
     t.add_argument("--backbone", default="efficientnet_lite0")
     t.add_argument("--weights", default=None)
     t.add_argument("--no-progress", action="store_true")

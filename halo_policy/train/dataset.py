@@ -47,6 +47,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
                                  f"{frame_steps[:4].tolist()}...); collect with the memory stride")
             proprio, actions = ep.read("proprio"), ep.read("actions")
             text = np.asarray(encode_text(ep.instruction, max_text_tokens), np.int64)
+            success = bool(ep.success)
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -56,7 +57,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
                              f"{len(frame_steps)}; rebuild it with `halo encode`")
         if not np.all(np.isfinite(feats)):
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
-        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, bool(ep.success)))
+        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out

@@ -217,16 +217,28 @@ def train(spec: TrainSpec) -> dict:
             bar.set_postfix(train=f"{metrics['l1']:.4f}", val=f"{val:.4f}", best=state["best_epoch"])
         _checkpoint(out, model, optimizer, scheduler, state, rank, world)
         bar.update()
+        stop = None
         if state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
-            stop_reason = "early_stop"
-            break
-        if cfg.max_minutes and state["train_seconds"] > cfg.max_minutes * 60:
-            stop_reason = "time_budget"
+            stop = "early_stop"
+        elif cfg.max_minutes and state["train_seconds"] > cfg.max_minutes * 60:
+            stop = "time_budget"
+        if world > 1:  # rank 0 validates and decides; every rank must leave the loop together
+            decision = [stop, state["best_val"], state["best_epoch"]]
+            dist.broadcast_object_list(decision, src=0)
+            stop, state["best_val"], state["best_epoch"] = decision
+        if stop:
+            stop_reason = stop
             break
     bar.close()
     if writer:
         writer.close()
-    return {"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
+    checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
+    ranks_equal = True
+    if world > 1:  # DDP keeps replicas equal; check it rather than trust it
+        sums = [None] * world
+        dist.all_gather_object(sums, checksum)
+        ranks_equal = all(abs(s - sums[0]) <= 1e-9 * max(1.0, abs(sums[0])) for s in sums)
+    return {"param_checksum": checksum, "ranks_equal": ranks_equal,"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
             "best_epoch": state["best_epoch"], "train_seconds": state["train_seconds"], "stop": stop_reason,
             "train_episodes": len(train_eps), "val_episodes": len(val_eps), "world_size": world,
             "params": sum(p.numel() for p in model.parameters())}

@@ -1,0 +1,348 @@
+"""Closed-loop evaluation of a trained run in its MuJoCo task, on seeds disjoint from training.
+
+The policy is queried at the memory stride (``policy.config.stride``): the env renders every
+``stride`` steps, both cameras are encoded by the run's frozen backbone, one
+``predict_action_chunk`` returns a chunk, and its first ``stride`` actions are executed (receding
+horizon); those executed actions are passed as ``ACTIONS_SINCE`` at the next query.
+
+Episode ``i`` uses seed ``seed + i`` (default ``seed = 1_000_000``); seeds inside the run's
+``config["data"]["train_seeds"]`` are refused. Each episode is deterministic given its seed:
+torch runs with one thread everywhere, in-process (``workers=1``) and in each spawned worker.
+
+`evaluate` writes nothing but the optional videos; it returns a dict (the CLI writes JSON).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+
+from halo_policy.envs.base import CAMERAS
+from halo_policy.eval.metrics import summarize
+from halo_policy.models import batch_keys as K
+
+DEFAULT_SEED = 1_000_000
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """What a worker needs to rebuild the policy, the backbone and the env (picklable)."""
+
+    run_dir: str
+    task: str
+    preset: str
+    image_size: int
+    backbone: str
+    backbone_weights: str | None
+    max_steps: int | None = None
+    video_dir: str | None = None
+
+
+# --- loading -------------------------------------------------------------------------------------
+def load_backbone(name: str, weights: str | None):
+    """The run's frozen image backbone (`halo_policy.models.vision.build_backbone`)."""
+    from halo_policy.models.vision import build_backbone
+
+    return build_backbone(name, weights)
+
+
+def make_eval_env(spec: EvalSpec, stride: int):
+    from halo_policy.envs.registry import make_env
+
+    overrides = {} if spec.max_steps is None else {"max_steps": spec.max_steps}
+    return make_env(spec.task, spec.preset, image_size=spec.image_size, render_every=stride, **overrides)
+
+
+def _data_config(config: dict, run_dir) -> dict:
+    data = config.get("data")
+    if not isinstance(data, dict):
+        raise ValueError(f"{run_dir}/config.json has no 'data' section: cannot tell the task and backbone")
+    missing = [k for k in ("task", "preset", "image_size", "backbone") if k not in data]
+    if missing:
+        raise ValueError(f"{run_dir}/config.json: data section lacks {missing}")
+    return data
+
+
+def _backbone_fields(data: dict) -> tuple[str, str | None]:
+    bb = data["backbone"]
+    if isinstance(bb, str):
+        return bb, None
+    return bb["name"], bb.get("weights")
+
+
+class ClosedLoopAgent:
+    """A policy and its frozen backbone, driven one query at a time."""
+
+    def __init__(self, policy, backbone):
+        self.policy = policy
+        self.backbone = backbone
+        c = policy.config
+        self.stride = c.stride
+        if c.horizon < c.stride:
+            raise ValueError(f"policy horizon ({c.horizon}) is shorter than its stride ({c.stride})")
+        if c.num_cameras != len(CAMERAS):
+            raise ValueError(f"policy expects {c.num_cameras} cameras, the env has {len(CAMERAS)} {CAMERAS}")
+        self.device = next(policy.parameters()).device
+        self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        if instruction not in self._text:
+            from halo_policy.models.text import encode_text
+
+            ids = encode_text(instruction, self.policy.config.max_text_tokens) or [0]
+            t = torch.tensor([ids], dtype=torch.long, device=self.device)
+            self._text[instruction] = (t, torch.ones_like(t, dtype=torch.bool))
+        return self._text[instruction]
+
+    def check(self, image_size: int) -> None:
+        """Encode and infer once on blank input: checks the backbone fits the policy, and warms up
+        both (the first call of a torch module is slower and would skew the latencies)."""
+        c = self.policy.config
+        blank = np.zeros((len(CAMERAS), image_size, image_size, 3), np.uint8)
+        feats = self.backbone.encode(blank)
+        if tuple(feats.shape[1:]) != (c.n_tokens, c.feature_dim):
+            raise ValueError(f"backbone gives tokens of shape {tuple(feats.shape[1:])} at {image_size} px, the policy "
+                             f"was trained on (n_tokens, feature_dim) = ({c.n_tokens}, {c.feature_dim})")
+        self.policy.reset()
+        self.query({cam: blank[i] for i, cam in enumerate(CAMERAS)} | {"proprio": np.zeros(c.proprio_dim, np.float32)},
+                   "warm up", None)
+        self.policy.reset()
+
+    def query(self, obs: dict, instruction: str, actions_since: np.ndarray | None) -> tuple[np.ndarray, float, float]:
+        """(the next `stride` actions clipped to [-1, 1], encode ms, infer ms)."""
+        t0 = time.perf_counter()
+        images = np.stack([obs[cam] for cam in CAMERAS])
+        feats = self.backbone.encode(images).to(self.device, torch.float32)[None]  # (1, C, n, f)
+        t1 = time.perf_counter()
+        text, mask = self.text(instruction)
+        batch = {
+            K.FEATURES: feats,
+            K.PROPRIO: torch.as_tensor(obs["proprio"], dtype=torch.float32, device=self.device)[None],
+            K.TEXT: text,
+            K.TEXT_MASK: mask,
+            K.ACTIONS_SINCE: None if actions_since is None else
+            torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
+        }
+        chunk = self.policy.predict_action_chunk(batch)[0, : self.stride]
+        actions = np.clip(chunk.detach().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        t2 = time.perf_counter()
+        return actions, 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+
+
+def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = False,
+                keep_actions: bool = False) -> dict[str, Any]:
+    """One closed-loop episode. The result has seed, success, decision_correct, failed, steps,
+    queries, wall_s, latencies_ms (encode + infer per query), encode_ms, infer_ms, action_digest
+    (sha256 of the executed actions); plus `actions` (T, A) with keep_actions and `frames`
+    {camera: (F, H, W, 3)} at the queries with record_frames."""
+    stride = agent.stride
+    t_start = time.perf_counter()
+    agent.policy.reset()
+    obs, info = env.reset(seed=int(seed))
+    instruction = info["instruction"]
+    executed: list[np.ndarray] = []
+    frames: dict[str, list[np.ndarray]] = {cam: [] for cam in CAMERAS}
+    encode_ms, infer_ms = [], []
+    since, step, done = None, 0, False
+    while not done:
+        if record_frames:
+            for cam in CAMERAS:
+                frames[cam].append(obs[cam])
+        chunk, enc, inf = agent.query(obs, instruction, since)
+        encode_ms.append(enc)
+        infer_ms.append(inf)
+        for action in chunk:
+            obs, _, terminated, truncated, info = env.step(action)
+            executed.append(action)
+            step += 1
+            if terminated or truncated:
+                done = True
+                break
+        since = chunk  # a full stride was executed whenever there is a next query
+    actions = np.stack(executed).astype(np.float32)
+    result = {
+        "seed": int(seed),
+        "success": bool(info["success"]),
+        "decision_correct": info["decision_correct"] if info["decision_correct"] is None else bool(info["decision_correct"]),
+        "failed": bool(info["failed"]),
+        "steps": step,
+        "queries": len(encode_ms),
+        "wall_s": time.perf_counter() - t_start,
+        "latencies_ms": [round(e + i, 4) for e, i in zip(encode_ms, infer_ms)],
+        "encode_ms": float(np.mean(encode_ms)),
+        "infer_ms": float(np.mean(infer_ms)),
+        "action_digest": hashlib.sha256(actions.tobytes()).hexdigest()[:16],
+    }
+    assert result["queries"] == math.ceil(step / stride)
+    if keep_actions:
+        result["actions"] = actions
+    if record_frames:
+        result["frames"] = {cam: np.stack(f) for cam, f in frames.items()}
+    return result
+
+
+def write_video(frames: dict[str, np.ndarray], path: Path, stride: int) -> Path:
+    """MP4 of the frames seen at the queries (cameras side by side), played in real time."""
+    from halo_policy.data.video import write_episode_video
+
+    source = SimpleNamespace(num_frames=len(frames[CAMERAS[0]]), cameras=list(CAMERAS), frames=frames)
+    return write_episode_video(source, path, fps=10 / stride)
+
+
+# --- one evaluation context per process ----------------------------------------------------------
+class _Context:
+    def __init__(self, spec: EvalSpec, policy=None, backbone=None):
+        from halo_policy.train.checkpoint import load_policy
+
+        if policy is None:
+            policy, _ = load_policy(spec.run_dir)
+        if backbone is None:
+            backbone = load_backbone(spec.backbone, spec.backbone_weights)
+        self.spec = spec
+        self.agent = ClosedLoopAgent(policy, backbone)
+        self.agent.check(spec.image_size)
+        self.env = make_eval_env(spec, self.agent.stride)
+        self.env.reset(seed=0)  # creates the rendering context now, not inside the first episode's wall time
+
+    def episode(self, seed: int) -> dict[str, Any]:
+        video = self.spec.video_dir is not None
+        result = run_episode(self.agent, self.env, seed, record_frames=video)
+        if video:
+            frames = result.pop("frames")
+            result["video"] = str(write_video(frames, Path(self.spec.video_dir) / f"seed_{seed}.mp4",
+                                              self.agent.stride))
+        return result
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: _Context | None = None
+
+
+def _init_worker(spec: EvalSpec) -> None:
+    # one torch thread per worker: with two, each worker ran 4x slower on these machines
+    torch.set_num_threads(1)
+    global _WORKER
+    _WORKER = _Context(spec)
+
+
+def _worker_episode(seed: int) -> dict[str, Any]:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.episode(seed)
+
+
+# --- driver --------------------------------------------------------------------------------------
+def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
+             video_dir=None, progress: bool = True, max_steps: int | None = None) -> dict[str, Any]:
+    """Evaluate the run's best weights in closed loop on `episodes` seeds `seed + i`.
+
+    Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
+    [first, last + 1) like config["data"]["train_seeds"], ...), the `summarize` fields
+    (`halo_policy.eval.metrics`) and "episodes": the per-episode results (`run_episode`) in seed
+    order. Raises ValueError for a task other than the run's and for seeds inside its training
+    seeds."""
+    from tqdm import tqdm
+
+    from halo_policy.envs.registry import get_spec
+    from halo_policy.train.checkpoint import load_policy
+
+    for name, value in (("episodes", episodes), ("workers", workers)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    base = DEFAULT_SEED if seed is None else int(seed)
+    if base < 0:
+        raise ValueError(f"seed must be >= 0, got {base}")
+
+    policy, config = load_policy(run_dir)
+    data = _data_config(config, run_dir)
+    run_task = data["task"]
+    if task is not None and task != run_task:
+        raise ValueError(f"run {run_dir} was trained on {run_task!r}, not {task!r}; evaluate it on {run_task!r}")
+    get_spec(run_task)
+    seeds = [base + i for i in range(episodes)]
+    train = data.get("train_seeds")
+    if train is not None:
+        lo, hi = int(train[0]), int(train[1])
+        clash = [s for s in seeds if lo <= s < hi]
+        if clash:
+            raise ValueError(f"evaluation seed {clash[0]} (of {len(clash)}) lies inside the training seeds "
+                             f"[{lo}, {hi}); choose a seed >= {hi} or one with seed + episodes <= {lo}")
+    name, weights = _backbone_fields(data)
+    policy_cfg, stride = policy.config.to_dict(), policy.config.stride
+    spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
+                    backbone=name, backbone_weights=weights, max_steps=max_steps,
+                    video_dir=None if video_dir is None else str(video_dir))
+    if video_dir is not None:
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
+
+    t0 = time.perf_counter()
+    # loaded here for both paths: a backbone that is missing or does not fit the policy fails
+    # with its own message rather than as a broken worker pool
+    backbone = load_backbone(name, weights)
+    ClosedLoopAgent(policy, backbone).check(spec.image_size)
+    backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
+    results: dict[int, dict] = {}
+    workers = min(workers, episodes)
+    bar = tqdm(total=episodes, desc=f"eval {run_task}", unit="ep", disable=not progress, leave=False)
+    try:
+        if workers == 1:
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            ctx = None
+            try:
+                ctx = _Context(spec, policy, backbone)
+                for s in seeds:
+                    results[s] = ctx.episode(s)
+                    bar.update()
+            finally:
+                if ctx is not None:
+                    ctx.close()
+                torch.set_num_threads(threads)
+        else:
+            del policy, backbone  # each worker loads its own
+            # spawn: each worker makes its own rendering context; forking one is not safe
+            pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                          initargs=(spec,))
+            try:
+                futures = {pool.submit(_worker_episode, s): s for s in seeds}
+                for fut in cf.as_completed(futures):
+                    results[futures[fut]] = fut.result()
+                    bar.update()
+            except cf.BrokenExecutor as e:  # a worker crashed or its initializer raised
+                raise RuntimeError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error "
+                                   f"in this process") from e
+            finally:  # on an error (or Ctrl-C) do not run the remaining episodes first
+                pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+
+    ordered = [results[s] for s in seeds]
+    return {
+        "run_dir": str(run_dir),
+        "task": run_task,
+        "preset": data["preset"],
+        "policy": policy_cfg.get("policy"),
+        "attention": policy_cfg.get("attention"),
+        "backbone": backbone_id,
+        "image_size": spec.image_size,
+        "stride": stride,
+        "max_steps": max_steps,
+        "workers": workers,
+        "seeds": [seeds[0], seeds[-1] + 1],
+        **summarize(ordered, wall_s=wall),
+        "episodes": ordered,
+    }

@@ -1,0 +1,237 @@
+"""Closed-loop evaluation: Wilson intervals, summaries, and real short episodes in RetrieveObject."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from halo_policy.eval import runner
+from halo_policy.eval.metrics import format_summary, summarize, wilson_interval
+from halo_policy.eval.runner import ClosedLoopAgent, EvalSpec, evaluate, make_eval_env, run_episode
+from halo_policy.models import batch_keys as K
+from halo_policy.models.policy import HaloPolicy, PolicyConfig
+from halo_policy.train.checkpoint import BEST, write_config, save_weights
+
+TASK = "RetrieveObject-v0"
+MAX_STEPS = 20  # 3 queries: steps 0, 8, 16
+STRIDE = 8
+
+
+# --- metrics -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("k, n, expected", [
+    (8, 10, (0.490, 0.943)),
+    (0, 10, (0.000, 0.278)),
+    (10, 10, (0.722, 1.000)),
+    (25, 50, (0.366, 0.634)),
+    (1, 1, (0.207, 1.000)),
+])
+def test_wilson_interval_known_values(k, n, expected):
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(expected[0], abs=5e-4) and hi == pytest.approx(expected[1], abs=5e-4)
+
+
+def test_wilson_interval_edge_cases():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    lo90, hi90 = wilson_interval(8, 10, z=1.645)
+    lo95, hi95 = wilson_interval(8, 10)
+    assert lo95 < lo90 < 0.8 < hi90 < hi95
+    for bad in ((11, 10), (-1, 10), (0, -1)):
+        with pytest.raises(ValueError):
+            wilson_interval(*bad)
+
+
+def test_summarize_and_format():
+    results = [
+        {"seed": 10, "success": True, "decision_correct": True, "steps": 100, "wall_s": 1.0, "latencies_ms": [1.0, 3.0]},
+        {"seed": 11, "success": False, "decision_correct": False, "steps": 200, "wall_s": 2.0, "latencies_ms": [2.0]},
+        {"seed": 12, "success": False, "decision_correct": None, "steps": 300, "wall_s": 3.0, "latencies_ms": [6.0]},
+        {"seed": 13, "success": False, "decision_correct": True, "steps": 400, "wall_s": 4.0, "latencies_ms": [4.0]},
+    ]
+    s = summarize(results, wall_s=5.5)
+    assert s["num_episodes"] == 4 and s["successes"] == 1 and s["success_rate"] == 0.25
+    assert s["ci95"] == pytest.approx(list(wilson_interval(1, 4)))
+    assert s["decisions"] == 3 and s["decision_accuracy"] == pytest.approx(2 / 3)
+    assert s["mean_latency_ms"] == pytest.approx(3.2) and s["queries"] == 5
+    assert s["p95_latency_ms"] == pytest.approx(float(np.percentile([1, 3, 2, 6, 4], 95)))
+    assert s["mean_episode_steps"] == 250 and s["wall_s"] == 5.5 and s["episode_wall_s"] == 10.0
+    assert s["outcomes"] == "Sx.f"
+    text = format_summary(s | {"task": TASK, "episodes": results})
+    assert TASK in text and "0.250" in text and "Sx.f" in text and "failed seeds: 11, 12, 13" in text
+    assert "seed 10" in text
+    assert summarize([])["success_rate"] is None  # nothing to summarise does not crash
+    format_summary(summarize([]))
+
+
+# --- a tiny run directory ------------------------------------------------------------------------
+class StandInBackbone(nn.Module):
+    """Same `encode` contract as vision.FrozenBackbone: uint8 (N, H, W, 3) -> (N, 4, feature_dim)."""
+
+    def __init__(self, feature_dim: int = 16):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.proj = nn.Linear(3, feature_dim)
+        with torch.no_grad():
+            self.proj.weight.copy_(torch.randn(feature_dim, 3, generator=g))
+            self.proj.bias.zero_()
+
+    @torch.no_grad()
+    def encode(self, images):
+        x = torch.as_tensor(np.asarray(images)).float() / 255.0  # (N, H, W, 3)
+        N, H, W, _ = x.shape
+        quads = x.reshape(N, 2, H // 2, 2, W // 2, 3).mean(dim=(2, 4)).reshape(N, 4, 3)
+        return self.proj(quads)
+
+
+def _real_backbone():
+    try:
+        from halo_policy.models.vision import build_backbone
+
+        return build_backbone("efficientnet_lite0", None)
+    except Exception as e:  # not written yet, or its packages missing
+        pytest.skip(f"the real efficientnet_lite0 backbone is not available: {type(e).__name__}: {e}")
+
+
+def _tiny_policy(feature_dim: int, n_tokens: int, seed: int = 0) -> HaloPolicy:
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(d_model=32, n_heads=2, n_local_layers=1, n_retrieval_layers=1, window=6, k=2, horizon=16,
+                       stride=STRIDE, feature_dim=feature_dim, n_tokens=n_tokens, dropout=0.0, text_buckets=64)
+    return HaloPolicy(cfg).eval()
+
+
+def make_run(path, feature_dim, n_tokens, backbone="efficientnet_lite0", train_seeds=(0, 100)):
+    policy = _tiny_policy(feature_dim, n_tokens)
+    write_config(path, {"policy": policy.config.to_dict(), "train": {},
+                        "data": {"task": TASK, "preset": "quick", "image_size": 64,
+                                 "backbone": {"name": backbone, "weights": None},
+                                 "train_seeds": list(train_seeds)}})
+    save_weights(path / BEST, policy)
+    return path
+
+
+@pytest.fixture(scope="module")
+def real_run(tmp_path_factory):
+    bb = _real_backbone()
+    n_tokens, feature_dim = bb.encode(np.zeros((1, 64, 64, 3), np.uint8)).shape[1:]
+    return make_run(tmp_path_factory.mktemp("run"), int(feature_dim), int(n_tokens))
+
+
+@pytest.fixture()
+def stand_in_run(tmp_path, monkeypatch):
+    """A run whose backbone is the stand-in (in-process evaluation only)."""
+    monkeypatch.setattr(runner, "load_backbone", lambda name, weights: StandInBackbone(16))
+    return make_run(tmp_path / "run", 16, 4, backbone="stand-in")
+
+
+# --- closed loop -------------------------------------------------------------------------------
+EPISODE_FIELDS = {"seed", "success", "decision_correct", "failed", "steps", "queries", "wall_s", "latencies_ms",
+                  "encode_ms", "infer_ms", "action_digest"}
+
+
+@pytest.fixture(scope="module")
+def real_result(real_run):
+    return evaluate(real_run, episodes=2, progress=False, max_steps=MAX_STEPS)
+
+
+def test_closed_loop_with_real_backbone(real_result):
+    out = real_result
+    assert out["task"] == TASK and out["num_episodes"] == 2 and out["seeds"] == [1_000_000, 1_000_002]
+    assert out["workers"] == 1 and out["stride"] == STRIDE and out["max_steps"] == MAX_STEPS
+    assert 0 <= out["success_rate"] <= 1 and 0 <= out["ci95"][0] <= out["ci95"][1] <= 1
+    assert out["mean_latency_ms"] > 0 and out["p95_latency_ms"] > 0
+    for i, ep in enumerate(out["episodes"]):
+        assert EPISODE_FIELDS <= set(ep)
+        assert ep["seed"] == 1_000_000 + i
+        assert 1 <= ep["steps"] <= MAX_STEPS
+        assert ep["queries"] == math.ceil(ep["steps"] / STRIDE) == len(ep["latencies_ms"])
+        assert ep["decision_correct"] in (None, True, False)
+    assert out["episodes"][0]["action_digest"] != out["episodes"][1]["action_digest"]  # seeds differ
+    assert "success rate" in format_summary(out)
+
+
+def test_deterministic_across_worker_processes(real_run, real_result):
+    """Same seeds again, now in two spawned workers: the same actions and outcomes."""
+    again = evaluate(real_run, episodes=2, workers=2, progress=False, max_steps=MAX_STEPS)
+    assert again["workers"] == 2
+    for a, b in zip(real_result["episodes"], again["episodes"]):
+        assert (a["seed"], a["action_digest"], a["success"], a["steps"]) == \
+               (b["seed"], b["action_digest"], b["success"], b["steps"])
+
+
+def test_queries_every_stride_and_actions_since():
+    """The policy is queried at steps 0, 8, 16, ...; each query after the first receives exactly
+    the stride of actions executed since, and the executed actions are the clipped chunk."""
+    policy = _tiny_policy(16, 4)
+    with torch.no_grad():  # big outputs so clipping matters
+        policy.action_std.fill_(5.0)
+    calls = []
+    original = policy.predict_action_chunk
+
+    def counting(obs):
+        chunk = original(obs)
+        since = obs[K.ACTIONS_SINCE]
+        calls.append((None if since is None else since[0].clone().numpy(), chunk[0].clone().numpy()))
+        return chunk
+
+    policy.predict_action_chunk = counting
+    spec = EvalSpec(run_dir="-", task=TASK, preset="quick", image_size=64, backbone="stand-in",
+                    backbone_weights=None, max_steps=MAX_STEPS)
+    agent = ClosedLoopAgent(policy, StandInBackbone(16))
+    env = make_eval_env(spec, STRIDE)
+    try:
+        assert env.render_every == STRIDE
+        res = run_episode(agent, env, seed=1_000_123, keep_actions=True, record_frames=True)
+    finally:
+        env.close()
+    steps, actions = res["steps"], res["actions"]
+    assert len(calls) == res["queries"] == math.ceil(steps / STRIDE)
+    assert actions.shape == (steps, 4) and np.abs(actions).max() <= 1.0
+    assert np.abs(np.stack([c for _, c in calls])).max() > 1.0  # the raw chunks did need clipping
+    assert calls[0][0] is None
+    for q, (since, chunk) in enumerate(calls):
+        n = min(STRIDE, steps - q * STRIDE)
+        np.testing.assert_array_equal(actions[q * STRIDE:q * STRIDE + n], np.clip(chunk[:n], -1, 1))
+        if q:
+            np.testing.assert_array_equal(since, actions[(q - 1) * STRIDE:q * STRIDE])
+    assert res["frames"]["agentview"].shape == (res["queries"], 64, 64, 3)
+
+
+def test_stand_in_evaluate_deterministic_with_video(stand_in_run, tmp_path):
+    videos = tmp_path / "videos"
+    threads = torch.get_num_threads()
+    a = evaluate(stand_in_run, episodes=1, seed=5_000, progress=False, max_steps=MAX_STEPS, video_dir=videos)
+    b = evaluate(stand_in_run, episodes=1, seed=5_000, progress=False, max_steps=MAX_STEPS)
+    assert a["episodes"][0]["action_digest"] == b["episodes"][0]["action_digest"]
+    assert a["episodes"][0]["steps"] == b["episodes"][0]["steps"] == MAX_STEPS  # random policy: truncated
+    path = videos / "seed_5000.mp4"
+    assert a["episodes"][0]["video"] == str(path) and path.stat().st_size > 0
+    assert torch.get_num_threads() == threads  # the in-process run's 1 thread is undone afterwards
+
+
+def test_training_seeds_refused(stand_in_run):
+    with pytest.raises(ValueError, match=r"training seeds \[0, 100\)"):
+        evaluate(stand_in_run, episodes=2, seed=50, progress=False, max_steps=MAX_STEPS)
+    with pytest.raises(ValueError, match="seed 98 .*inside the training seeds"):  # 98, 99 clash; 100 not
+        evaluate(stand_in_run, episodes=3, seed=98, progress=False, max_steps=MAX_STEPS)
+    ok = evaluate(stand_in_run, episodes=1, seed=100, progress=False, max_steps=STRIDE)  # just past them
+    assert ok["episodes"][0]["seed"] == 100 and ok["episodes"][0]["queries"] == 1
+
+
+def test_other_task_refused(stand_in_run):
+    with pytest.raises(ValueError, match="RetrieveObject-v0.*HeatStove-v0"):
+        evaluate(stand_in_run, task="HeatStove-v0", episodes=1, progress=False)
+
+
+def test_bad_arguments_refused(stand_in_run):
+    for kw in ({"episodes": 0}, {"workers": 0}, {"max_steps": 0}, {"seed": -1}):
+        with pytest.raises(ValueError):
+            evaluate(stand_in_run, progress=False, **kw)
+
+
+def test_backbone_that_does_not_fit_the_policy_is_refused(stand_in_run, monkeypatch):
+    monkeypatch.setattr(runner, "load_backbone", lambda name, weights: StandInBackbone(8))  # policy wants 16
+    with pytest.raises(ValueError, match=r"backbone gives tokens of shape \(4, 8\).*\(4, 16\)"):
+        evaluate(stand_in_run, episodes=1, progress=False, max_steps=MAX_STEPS)

@@ -1,0 +1,111 @@
+"""Training on the feature cache: a run directory, exact resume, DDP replicas equal, clear errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from halo_policy.data.collect import CollectionSpec, collect
+from halo_policy.train import checkpoint as ckpt
+from halo_policy.train.loop import TrainSpec, train
+
+TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
+FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.25}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_data")
+    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=4, out=out), progress=False)
+    return out
+
+
+def run(data, out, epochs, resume=False, policy="halo"):
+    return train(TrainSpec(data=data, out=out, policy=policy, progress=False, resume=resume,
+                           train_overrides=FAST | {"epochs": epochs}, policy_overrides=TINY))
+
+
+def test_run_directory_and_loss(data, tmp_path):
+    result = run(data, tmp_path / "run", epochs=3)
+    for name in (ckpt.CONFIG, ckpt.BEST, ckpt.LAST, ckpt.STATE):
+        assert (tmp_path / "run" / name).is_file()
+    config = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())
+    assert config["policy"]["policy"] == "halo" and config["train"]["epochs"] == 3
+    assert config["data"]["task"] == "RetrieveObject-v0" and config["data"]["train_seeds"] == [0, 4]
+    assert set(config["data"]["train_episodes"]).isdisjoint(config["data"]["val_episodes"])
+    assert result["steps"] == 3 * 2 and result["best_val_l1"] < 5.0
+    assert any((tmp_path / "run" / "tb").iterdir())
+    policy, _ = ckpt.load_policy(tmp_path / "run")
+    assert not policy.training and float(policy.action_std.min()) > 0
+
+
+def test_resume_continues_exactly(data, tmp_path, monkeypatch):
+    import halo_policy.train.loop as loop
+
+    run(data, tmp_path / "straight", epochs=4)
+    real_checkpoint, calls = loop._checkpoint, []
+
+    def killed_after_two_epochs(*args, **kwargs):
+        real_checkpoint(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the process dies right after its second checkpoint
+
+    monkeypatch.setattr(loop, "_checkpoint", killed_after_two_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        run(data, tmp_path / "killed", epochs=4)
+    monkeypatch.setattr(loop, "_checkpoint", real_checkpoint)
+    result = run(data, tmp_path / "killed", epochs=4, resume=True)
+    assert result["epochs"] == 4
+    a, b = load_file(tmp_path / "straight" / ckpt.LAST), load_file(tmp_path / "killed" / ckpt.LAST)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert (a[key] == b[key]).all(), key
+
+
+def test_existing_run_is_not_overwritten(data, tmp_path):
+    run(data, tmp_path / "run", epochs=1)
+    with pytest.raises(ValueError, match="--resume"):
+        run(data, tmp_path / "run", epochs=1)
+
+
+def test_checkpoint_of_another_policy_is_refused(data, tmp_path):
+    run(data, tmp_path / "run", epochs=1, policy="no_memory")
+    with pytest.raises(ckpt.CheckpointError, match="no_memory"):
+        ckpt.load_policy(tmp_path / "run", expect_policy="halo")
+
+
+def test_dataset_without_cache_gets_one_built_and_stale_cache_is_rebuilt(data, tmp_path):
+    from halo_policy.data.feature_cache import CacheError, open_cache
+    from halo_policy.models.vision import build_backbone
+
+    backbone = build_backbone()
+    cache = open_cache(data, backbone.identity(), 64)  # built by the runs above
+    assert cache.num_episodes == 4
+    extra = tmp_path / "more"
+    import shutil
+
+    shutil.copytree(data, extra)
+    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=5, out=extra), progress=False)
+    with pytest.raises(CacheError, match="episode_000004"):
+        open_cache(extra, backbone.identity(), 64)
+
+
+def test_ddp_two_processes_keep_equal_weights(data, tmp_path):
+    out = tmp_path / "ddp"
+    options = [f"--policy-option={k}={v}" for k, v in TINY.items()]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "-m", "halo_policy.cli", "train", "--data", str(data), "--out", str(out), "--epochs", "2",
+           "--batch-size", "1", "--no-progress", *options]
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["ranks_equal"] is True
+    assert Path(out / ckpt.BEST).is_file()
