@@ -58,9 +58,18 @@ def make_episode(seed: int, F: int, H: int = SIZE, T: int = 12) -> Episode:
     )
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # Tiny batches: one thread is as fast, and on a busy 2-core machine two OpenMP threads
+    # waiting for each other cost ~1 s a call (benchmarks/bench_encoder.py --threads 2 1).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def backbone() -> FrozenBackbone:
-    torch.set_num_threads(min(2, torch.get_num_threads()))
     return build_backbone("efficientnet_lite0")
 
 
