@@ -14,7 +14,7 @@ C, N_TOK, FEAT, STRIDE, A, P = 2, 4, 16, 8, 4, 8
 
 
 def tiny_config(**kw) -> PolicyConfig:
-    base = dict(d_model=32, n_heads=4, n_local_layers=2, n_retrieval_layers=2, window=6, k=3, horizon=5,
+    base = dict(d_model=32, n_heads=4, n_local_layers=2, n_retrieval_layers=2, window=6, k=3, horizon=8,
                 feature_dim=FEAT, n_tokens=N_TOK, dropout=0.0, text_buckets=64)
     return PolicyConfig(**(base | kw))
 
@@ -31,8 +31,8 @@ def random_episode_batch(B=2, F_=9, seed=0):
         K.TEXT: torch.randint(0, 1000, (B, 7), generator=g),
         K.TEXT_MASK: torch.ones(B, 7, dtype=torch.bool),
         K.QUERY_STRIDES: torch.arange(F_).expand(B, F_).clone(),
-        K.TARGET_ACTIONS: torch.randn(B, F_, 5, A, generator=g),
-        K.TARGET_MASK: valid[:, :, None].expand(B, F_, 5).clone(),
+        K.TARGET_ACTIONS: torch.randn(B, F_, 8, A, generator=g),
+        K.TARGET_MASK: valid[:, :, None].expand(B, F_, 8).clone(),
     }
 
 

@@ -52,6 +52,9 @@ class PolicyConfig:
         for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.horizon < self.stride:
+            raise ValueError(f"PolicyConfig.horizon ({self.horizon}) must cover a stride ({self.stride}): "
+                             "the closed loop executes `stride` actions of each chunk")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -125,7 +128,7 @@ class HaloPolicy(nn.Module):
         self.readout = nn.Parameter(torch.randn(d) * 0.02)
         attention = c.attention if c.use_memory else "none"
         self.backbone = MemoryTransformer(d, c.n_heads, c.n_local_layers, c.n_retrieval_layers, c.window,
-                                          attention, c.k, c.tokens_per_step, c.dropout)
+                                          attention, c.k, c.dropout)
         self.action_head = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, c.horizon * c.action_dim))
         # normalisation statistics, fitted on the training data (`set_normalization`), saved with the weights
         for name, dim in (("action", c.action_dim), ("proprio", c.proprio_dim)):
@@ -211,6 +214,11 @@ class HaloPolicy(nn.Module):
             self.state = self.backbone.new_state()
         B = obs[K.PROPRIO].shape[0]
         if self._pending_obs is not None and c.use_memory:
+            since = obs.get(K.ACTIONS_SINCE)
+            if since is None or tuple(since.shape) != (B, c.stride, c.action_dim):
+                raise ValueError(f"obs[{K.ACTIONS_SINCE!r}] must hold the {c.stride} actions executed since the "
+                                 f"last query, shape {(B, c.stride, c.action_dim)}; got "
+                                 f"{None if since is None else tuple(since.shape)}")
             prev = torch.full((B,), self._step - c.stride, device=obs[K.PROPRIO].device)
             act = self.embed_actions(obs[K.ACTIONS_SINCE], prev)
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)

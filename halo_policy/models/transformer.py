@@ -40,7 +40,6 @@ class LocalLayer(nn.Module):
         self.qkv = nn.Linear(d, 3 * d)
         self.out = nn.Linear(d, d)
         self.mlp = MLP(d, 4 * d, dropout)
-        self.dropout = dropout
 
     def _heads(self, x):  # (B, L, D) -> (B, H, L, dh)
         B, L, _ = x.shape
@@ -107,9 +106,9 @@ class StreamingState:
 
 class MemoryTransformer(nn.Module):
     def __init__(self, d: int, n_heads: int, n_local: int, n_retrieval: int, window: int, attention: str,
-                 k: int, tokens_per_step: int, dropout: float = 0.0):
+                 k: int, dropout: float = 0.0):
         super().__init__()
-        self.window, self.T = window, tokens_per_step
+        self.window = window
         self.local = nn.ModuleList(LocalLayer(d, n_heads, window, dropout) for _ in range(n_local))
         self.retrieval = nn.ModuleList(RetrievalLayer(d, n_heads, attention, k, dropout) for _ in range(n_retrieval))
         self.norm_out = nn.LayerNorm(d)
