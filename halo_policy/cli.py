@@ -26,7 +26,8 @@ def _cmd_collect(args) -> dict:
     from halo_policy.data.collect import CollectionSpec, collect
 
     spec = CollectionSpec(task=args.task, preset=args.preset, episodes=args.episodes, out=Path(args.out),
-                          seed=args.seed, workers=args.workers, video=args.video, image_size=args.image_size)
+                          seed=args.seed, workers=args.workers, video=args.video, image_size=args.image_size,
+                          frame_every=args.frame_every)
     summary = collect(spec, progress=not args.no_progress)
     print(f"{args.task}: {summary['episodes']} episodes in {args.out} "
           f"({summary['collected_now']} collected now, {summary['resumed_from']} already there)")
@@ -110,7 +111,7 @@ def _cmd_run(args) -> None:
     for env_id in task_ids():
         ns = argparse.Namespace(task=env_id, preset=args.preset, episodes=episodes, out=out / "data" / env_id,
                                 seed=args.seed, workers=args.workers, video=args.video, image_size=64,
-                                no_progress=args.no_progress)
+                                frame_every=8, no_progress=args.no_progress)
         summary = _cmd_collect(ns)
         info = dataset_summary(ns.out)
         report[env_id] = {**summary, "steps": info.get("total_steps"), "bytes": info.get("bytes_on_disk")}
@@ -173,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=1)
     c.add_argument("--image-size", type=int, default=64, choices=(64, 96))
+    c.add_argument("--frame-every", type=int, default=8,
+                   help="keep frames every N steps (8, the memory stride; 1 also trains queries between strides)")
     c.add_argument("--video", action="store_true", help="also write an MP4 of both cameras per episode")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(fn=_cmd_collect)

@@ -23,14 +23,16 @@ def random_episode_batch(B=2, F_=9, seed=0):
     g = torch.Generator().manual_seed(seed)
     valid = torch.ones(B, F_, dtype=torch.bool)
     valid[1, F_ - 2:] = False  # a shorter second episode
+    features, proprio = torch.randn(B, F_, C, N_TOK, FEAT, generator=g), torch.randn(B, F_, P, generator=g)
     return {
-        K.FEATURES: torch.randn(B, F_, C, N_TOK, FEAT, generator=g),
-        K.PROPRIO: torch.randn(B, F_, P, generator=g),
+        K.FEATURES: features, K.QUERY_FEATURES: features,
+        K.PROPRIO: proprio, K.QUERY_PROPRIO: proprio,
         K.STRIDE_ACTIONS: torch.randn(B, F_, STRIDE, A, generator=g),
         K.FRAME_VALID: valid,
         K.TEXT: torch.randint(0, 1000, (B, 7), generator=g),
         K.TEXT_MASK: torch.ones(B, 7, dtype=torch.bool),
         K.QUERY_STRIDES: torch.arange(F_).expand(B, F_).clone(),
+        K.QUERY_STEPS: torch.arange(F_).expand(B, F_).clone() * STRIDE,
         K.TARGET_ACTIONS: torch.randn(B, F_, 8, A, generator=g),
         K.TARGET_MASK: valid[:, :, None].expand(B, F_, 8).clone(),
     }
@@ -74,6 +76,7 @@ def test_memory_changes_the_prediction_and_no_memory_ignores_it():
     batch = random_episode_batch()
     other = {**batch, K.FEATURES: batch[K.FEATURES].clone()}
     other[K.FEATURES][:, :3] = torch.randn_like(other[K.FEATURES][:, :3])  # change only early frames
+    other[K.QUERY_FEATURES] = other[K.FEATURES]
     for use_memory, should_differ in ((True, True), (False, False)):
         policy = HaloPolicy(tiny_config(use_memory=use_memory)).eval()
         with torch.no_grad():

@@ -188,8 +188,9 @@ class HaloPolicy(nn.Module):
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
         q = batch[K.QUERY_STRIDES]  # (B, Q)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, d)
-        q_obs = torch.gather(obs_emb, 1, q[:, :, None, None].expand(-1, -1, *obs_emb.shape[2:]))
-        steps = self.step_tokens(q_obs, text_emb[:, None], q * c.stride)  # (B, Q, T, d)
+        q_steps = batch[K.QUERY_STEPS]
+        q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
+        steps = self.step_tokens(q_obs, text_emb[:, None], q_steps)  # (B, Q, T, d)
         out = self.backbone(entries, steps, c.entries_per_stride, q, entry_valid)
         pred = self.actions_from(out[:, :, -1])  # (B, Q, H, A), normalised
         target = self._norm(batch[K.TARGET_ACTIONS], "action")

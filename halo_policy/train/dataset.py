@@ -2,7 +2,12 @@
 
 Everything a batch needs is small once the frozen backbone's features are cached (tens of MB for 50
 demonstrations), so episodes are held in RAM as float16 features plus the low-dimensional arrays, and
-batches are assembled by sampling episodes and query strides.
+batches are assembled by sampling episodes and query steps.
+
+Memory entries come from the frames at multiples of the stride. When a dataset keeps frames more
+often (`halo collect --frame-every 1`), every recorded step is also a training query: its current
+observation is that frame, its memory the strides before it. The closed loop only queries at the
+stride; the extra queries are more supervision for the action head from the same demonstrations.
 """
 
 from __future__ import annotations
@@ -21,15 +26,23 @@ from halo_policy.models.text import encode_text
 @dataclass
 class EpisodeArrays:
     index: int
-    features: np.ndarray  # (F, C, n, f) float16
-    proprio: np.ndarray  # (F, P) at the frame steps
+    features: np.ndarray  # (F, C, n, f) float16, every recorded frame
+    proprio: np.ndarray  # (F, P) at the recorded frames' steps
     actions: np.ndarray  # (T, A)
     text: np.ndarray  # (L,) Qwen3 ids
     success: bool
+    frame_steps: np.ndarray | None = None  # (F,) control step of each frame; None: every stride
+    stride: int = 8
+
+    def __post_init__(self):
+        if self.frame_steps is None:
+            self.frame_steps = np.arange(self.features.shape[0]) * self.stride
+        self.memory_frames = np.flatnonzero(self.frame_steps % self.stride == 0)  # the memory's frames
 
     @property
     def num_frames(self) -> int:
-        return self.features.shape[0]
+        """Memory strides (frames at multiples of the stride)."""
+        return len(self.memory_frames)
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True):
@@ -42,9 +55,12 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             if only_successful and not ep.success:
                 continue
             frame_steps = ep.read("frame_steps")
-            if not np.array_equal(frame_steps, np.arange(len(frame_steps)) * stride):
-                raise ValueError(f"{path}: frames are not every {stride} steps from 0 (frame_steps "
-                                 f"{frame_steps[:4].tolist()}...); collect with the memory stride")
+            strided = frame_steps[frame_steps % stride == 0]
+            if stride % int(ep.meta.get("frame_every", stride)) or not np.array_equal(
+                    strided, np.arange(len(strided)) * stride):
+                raise ValueError(f"{path}: frames must include every multiple of {stride} steps from 0 "
+                                 f"(frame_steps {frame_steps[:4].tolist()}...); collect with --frame-every "
+                                 f"{stride} or a divisor of it")
             proprio, actions = ep.read("proprio"), ep.read("actions")
             text = np.asarray(encode_text(ep.instruction, max_text_tokens), np.int64)
             success = bool(ep.success)
@@ -57,7 +73,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
                              f"{len(frame_steps)}; rebuild it with `halo encode`")
         if not np.all(np.isfinite(feats)):
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
-        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success))
+        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
@@ -80,43 +96,48 @@ def normalization_stats(episodes) -> dict[str, np.ndarray]:
 
 
 def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, queries: int,
-               proprio_noise: float = 0.0) -> dict[str, torch.Tensor]:
-    """Pad the episodes to a common number of frames and pick up to `queries` query strides each."""
+               proprio_noise: float = 0.0, strided_queries: bool = False) -> dict[str, torch.Tensor]:
+    """Pad the episodes to a common number of memory strides and pick up to `queries` query steps
+    each, among all recorded frames (or only the stride's, as in closed loop, if `strided_queries`)."""
     B = len(episodes)
     Fm = max(e.num_frames for e in episodes)
     _, C, n, f = episodes[0].features.shape
     A, P = episodes[0].actions.shape[1], episodes[0].proprio.shape[1]
     Lm = max(len(e.text) for e in episodes)
-    Q = min(queries, Fm)
+    Q = min(queries, max(len(e.frame_steps) for e in episodes))
     feats = np.zeros((B, Fm, C, n, f), np.float32)
     proprio = np.zeros((B, Fm, P), np.float32)
     stride_actions = np.zeros((B, Fm, stride, A), np.float32)
     valid = np.zeros((B, Fm), bool)
     text = np.zeros((B, Lm), np.int64)
     text_mask = np.zeros((B, Lm), bool)
-    qs = np.zeros((B, Q), np.int64)
+    q_feats = np.zeros((B, Q, C, n, f), np.float32)
+    q_proprio = np.zeros((B, Q, P), np.float32)
+    q_steps = np.zeros((B, Q), np.int64)
     targets = np.zeros((B, Q, horizon, A), np.float32)
     tmask = np.zeros((B, Q, horizon), bool)
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
-        feats[b, :Fe] = e.features
-        proprio[b, :Fe] = e.proprio
-        if proprio_noise:
-            proprio[b, :Fe] += rng.normal(0.0, proprio_noise, (Fe, P))
+        noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
+        feats[b, :Fe] = e.features[e.memory_frames]
+        proprio[b, :Fe] = noisy[e.memory_frames]
         padded = np.zeros((Fe * stride + horizon, A), np.float32)
         padded[:T] = e.actions
         stride_actions[b, :Fe] = padded[: Fe * stride].reshape(Fe, stride, A)
         valid[b, :Fe] = True
         text[b, : len(e.text)] = e.text
         text_mask[b, : len(e.text)] = True
-        pick = rng.choice(Fe, size=Q, replace=Fe < Q)
-        qs[b] = np.sort(pick)
-        for j, s in enumerate(qs[b]):
-            t0 = s * stride
+        candidates = e.memory_frames if strided_queries else np.arange(len(e.frame_steps))
+        pick = np.sort(rng.choice(candidates, size=Q, replace=len(candidates) < Q))
+        q_feats[b] = e.features[pick]
+        q_proprio[b] = noisy[pick]
+        q_steps[b] = e.frame_steps[pick]
+        for j, t0 in enumerate(q_steps[b]):
             targets[b, j] = padded[t0: t0 + horizon]
             tmask[b, j] = np.arange(t0, t0 + horizon) < T
     return {K.FEATURES: torch.from_numpy(feats), K.PROPRIO: torch.from_numpy(proprio),
             K.STRIDE_ACTIONS: torch.from_numpy(stride_actions), K.FRAME_VALID: torch.from_numpy(valid),
             K.TEXT: torch.from_numpy(text), K.TEXT_MASK: torch.from_numpy(text_mask),
-            K.QUERY_STRIDES: torch.from_numpy(qs), K.TARGET_ACTIONS: torch.from_numpy(targets),
-            K.TARGET_MASK: torch.from_numpy(tmask)}
+            K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
+            K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
+            K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}

@@ -104,13 +104,14 @@ def train_step(model, batch, optimizer, scheduler, grad_clip: float) -> dict:
 
 @torch.no_grad()
 def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
-    """Mean validation loss on fixed query strides (the same every epoch: comparable numbers)."""
+    """Mean validation loss at fixed query strides (the same every epoch: comparable numbers), at
+    the stride only, as the closed loop queries."""
     model.eval()
     rng = np.random.default_rng(seed)
     losses = []
     for i in range(0, len(episodes), cfg.batch_size):
         batch = make_batch(episodes[i:i + cfg.batch_size], rng, policy_cfg.stride, policy_cfg.horizon,
-                           cfg.queries_per_episode)
+                           cfg.queries_per_episode, strided_queries=True)
         losses.append(float(model(batch)[0]))
     return float(np.mean(losses)) if losses else float("nan")
 

@@ -1,0 +1,41 @@
+"""Batches from episodes: memory at the stride, queries at any recorded step, targets aligned."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from halo_policy.models import batch_keys as K
+from halo_policy.train.dataset import EpisodeArrays, make_batch
+
+H = 6
+
+
+def episode(frame_every: int, T: int = 37) -> EpisodeArrays:
+    steps = np.arange(0, T, frame_every)
+    feats = np.broadcast_to(steps[:, None, None, None], (len(steps), 2, 3, 4)).astype(np.float16)
+    actions = np.arange(T, dtype=np.float32)[:, None].repeat(4, 1)  # action t holds the value t
+    proprio = steps[:, None].repeat(8, 1).astype(np.float32)
+    return EpisodeArrays(0, feats, proprio, actions, np.arange(5), True, steps)
+
+
+def test_memory_uses_stride_frames_and_queries_any_step():
+    ep = episode(frame_every=1)
+    assert ep.num_frames == 5  # steps 0, 8, 16, 24, 32
+    b = make_batch([ep], np.random.default_rng(0), 8, H, queries=30)
+    np.testing.assert_array_equal(b[K.FEATURES][0, :, 0, 0, 0].numpy(), [0, 8, 16, 24, 32])
+    steps = b[K.QUERY_STEPS][0].numpy()
+    assert (steps % 8 != 0).any()  # off-stride queries are used in training
+    np.testing.assert_array_equal(b[K.QUERY_STRIDES][0].numpy(), steps // 8)
+    np.testing.assert_array_equal(b[K.QUERY_FEATURES][0, :, 0, 0, 0].numpy(), steps)  # its own frame
+    for j, t in enumerate(steps):
+        valid = b[K.TARGET_MASK][0, j].numpy()
+        np.testing.assert_array_equal(b[K.TARGET_ACTIONS][0, j, valid, 0].numpy(), np.arange(t, t + H)[valid])
+        assert valid.sum() == min(H, 37 - t)
+    # the actions written into memory after frame j are steps 8j .. 8j+7
+    np.testing.assert_array_equal(b[K.STRIDE_ACTIONS][0, 1, :, 0].numpy(), np.arange(8, 16))
+
+
+def test_strided_queries_match_the_closed_loop():
+    for frame_every in (1, 8):
+        b = make_batch([episode(frame_every)], np.random.default_rng(1), 8, H, queries=5, strided_queries=True)
+        assert (b[K.QUERY_STEPS] % 8 == 0).all()
