@@ -66,7 +66,7 @@ def _cmd_encode(args) -> None:
 
 
 def _cmd_train(args) -> None:
-    from halo_policy.train.loop import TrainSpec, train
+    from halo_policy.train.loop import TrainSpec, dist_info, train
 
     _require_dataset(args.data)
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
@@ -78,9 +78,7 @@ def _cmd_train(args) -> None:
                      backbone=args.backbone, backbone_weights=args.weights, resume=args.resume,
                      progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides)
     result = train(spec)
-    from halo_policy.train.loop import _dist_info
-
-    if _dist_info()[0] == 0:
+    if dist_info()[0] == 0:
         _print_table(("run", "policy", "epochs", "steps", "best val l1", "best epoch", "minutes", "stop"),
                      [(args.out, args.policy, str(result["epochs"]), str(result["steps"]),
                        f"{result['best_val_l1']:.4f}", str(result["best_epoch"]),

@@ -71,7 +71,8 @@ class TrainSpec:
     policy_overrides: dict = field(default_factory=dict)
 
 
-def _dist_info() -> tuple[int, int]:
+def dist_info() -> tuple[int, int]:
+    """(rank, world size); (0, 1) outside a process group."""
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
@@ -81,7 +82,7 @@ def setup_distributed() -> tuple[int, int]:
     """Join the process group when started by torchrun (RANK/WORLD_SIZE set); else single process."""
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return _dist_info()
+    return dist_info()
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
