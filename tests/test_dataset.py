@@ -39,3 +39,35 @@ def test_strided_queries_match_the_closed_loop():
     for frame_every in (1, 8):
         b = make_batch([episode(frame_every)], np.random.default_rng(1), 8, H, queries=5, strided_queries=True)
         assert (b[K.QUERY_STEPS] % 8 == 0).all()
+
+
+def test_photometric_copies_are_seeded_and_used_only_when_augmenting():
+    from halo_policy.data.augment import AugmentedBackbone
+
+    class Mean:  # a stand-in trunk: the per-image mean intensity is all it reports
+        feature_dim = 1
+
+        def identity(self):
+            return "mean"
+
+        def num_tokens(self, size):
+            return 1
+
+        def encode(self, images):
+            import torch
+
+            return torch.as_tensor(np.asarray(images, np.float32).mean(axis=(1, 2, 3))).view(-1, 1, 1)
+
+    images = np.random.default_rng(0).integers(60, 200, (6, 8, 8, 3), dtype=np.uint8)
+    a, b = AugmentedBackbone(Mean(), 0), AugmentedBackbone(Mean(), 0)
+    np.testing.assert_array_equal(a.encode(images), b.encode(images))  # same copy, same augmentation
+    assert not np.allclose(AugmentedBackbone(Mean(), 1).encode(images), Mean().encode(images))
+    assert a.identity() == "mean+photo0"
+
+    ep = episode(frame_every=8)
+    ep.augmented = [ep.features + np.float16(1000)]
+    plain = make_batch([ep], np.random.default_rng(0), 8, H, queries=5)
+    assert float(plain[K.FEATURES].max()) < 1000
+    drawn = {float(make_batch([ep], np.random.default_rng(s), 8, H, queries=5, augment=True)[K.FEATURES].max()) > 999
+             for s in range(8)}
+    assert drawn == {True, False}  # both the clean features and the copy are drawn

@@ -12,7 +12,7 @@ stride; the extra queries are more supervision for the action head from the same
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ class EpisodeArrays:
     success: bool
     frame_steps: np.ndarray | None = None  # (F,) control step of each frame; None: every stride
     stride: int = 8
+    augmented: list = field(default_factory=list)  # photometrically augmented copies of `features`
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -45,7 +46,8 @@ class EpisodeArrays:
         return len(self.memory_frames)
 
 
-def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True):
+def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
+                  augmented_caches=()):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file."""
     store = DatasetStore(data_dir)
     out = []
@@ -73,7 +75,8 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
                              f"{len(frame_steps)}; rebuild it with `halo encode`")
         if not np.all(np.isfinite(feats)):
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
-        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride))
+        copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
+        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
@@ -96,9 +99,11 @@ def normalization_stats(episodes) -> dict[str, np.ndarray]:
 
 
 def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, queries: int,
-               proprio_noise: float = 0.0, strided_queries: bool = False) -> dict[str, torch.Tensor]:
+               proprio_noise: float = 0.0, strided_queries: bool = False, augment: bool = False
+               ) -> dict[str, torch.Tensor]:
     """Pad the episodes to a common number of memory strides and pick up to `queries` query steps
-    each, among all recorded frames (or only the stride's, as in closed loop, if `strided_queries`)."""
+    each, among all recorded frames (or only the stride's, as in closed loop, if `strided_queries`).
+    `augment` draws each episode's features from its clean or augmented copies."""
     B = len(episodes)
     Fm = max(e.num_frames for e in episodes)
     _, C, n, f = episodes[0].features.shape
@@ -119,7 +124,10 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
         noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
-        feats[b, :Fe] = e.features[e.memory_frames]
+        source = e.features
+        if augment and e.augmented:
+            source = ([e.features] + e.augmented)[rng.integers(len(e.augmented) + 1)]
+        feats[b, :Fe] = source[e.memory_frames]
         proprio[b, :Fe] = noisy[e.memory_frames]
         padded = np.zeros((Fe * stride + horizon, A), np.float32)
         padded[:T] = e.actions
@@ -129,7 +137,7 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         text_mask[b, : len(e.text)] = True
         candidates = e.memory_frames if strided_queries else np.arange(len(e.frame_steps))
         pick = np.sort(rng.choice(candidates, size=Q, replace=len(candidates) < Q))
-        q_feats[b] = e.features[pick]
+        q_feats[b] = source[pick]
         q_proprio[b] = noisy[pick]
         q_steps[b] = e.frame_steps[pick]
         for j, t0 in enumerate(q_steps[b]):

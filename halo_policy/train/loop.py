@@ -36,6 +36,7 @@ class TrainConfig:
     early_stop_epochs: int = 50
     queries_per_episode: int = 64  # query strides sampled per episode in a batch
     proprio_noise: float = 0.005
+    augment_copies: int = 2  # photometrically augmented feature caches (halo_policy/data/augment.py)
     val_fraction: float = 0.1
     grad_clip: float = 1.0
     max_minutes: float = 0.0  # > 0: stop after this much training time (checkpointed like the end)
@@ -153,7 +154,12 @@ def train(spec: TrainSpec) -> dict:
     else:
         policy_cfg = policy_config(spec.policy, spec.preset, feature_dim=cache.feature_dim,
                                    n_tokens=cache.n_tokens, **spec.policy_overrides)
-    episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens)
+    from halo_policy.data.augment import AugmentedBackbone
+
+    augmented = [build_cache(spec.data, AugmentedBackbone(backbone, k), progress=spec.progress and rank == 0)
+                 for k in range(cfg.augment_copies)]
+    episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
+                             augmented_caches=augmented)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
 
     torch.manual_seed(cfg.seed)
@@ -201,7 +207,7 @@ def train(spec: TrainSpec) -> dict:
         for _ in range(steps_per_epoch):
             idx = rng.choice(len(train_eps), size=min(cfg.batch_size, len(train_eps)), replace=False)
             batch = make_batch([train_eps[i] for i in idx], rng, policy_cfg.stride, policy_cfg.horizon,
-                               cfg.queries_per_episode, cfg.proprio_noise)
+                               cfg.queries_per_episode, cfg.proprio_noise, augment=True)
             metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip)
             state["step"] += 1
             if writer:
