@@ -11,7 +11,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import multiprocessing as mp
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,11 +91,6 @@ def _guess_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     return run_expert(env, spec.seed + index, reactive=True)
 
 
-def _init_worker() -> None:
-    # one thread per worker process: with two, each worker ran 4x slower on these machines
-    os.environ["OMP_NUM_THREADS"] = "1"
-
-
 # --- driver -----------------------------------------------------------------------------------
 def collect(spec: CollectionSpec, progress: bool = True) -> dict[str, Any]:
     store = DatasetStore(spec.out)
@@ -148,7 +142,7 @@ def _pool(workers: int):
     if workers == 1:
         return contextlib.nullcontext(None)  # in this process: no spawn cost for one worker
     # spawn: each worker makes its own EGL context; forking one is not safe
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
 
 
 def _run(pool, fn, spec, indices, desc, progress) -> dict[int, dict]:
