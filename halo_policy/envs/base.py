@@ -94,12 +94,6 @@ class Task(ABC):
     def event(self, name: str) -> None:
         self.events.append(Event(name, self.env.step_count))
 
-    def has_event(self, name: str) -> bool:
-        return any(e.name == name for e in self.events)
-
-    def event_step(self, name: str) -> int | None:
-        return next((e.step for e in self.events if e.name == name), None)
-
 
 class HaloEnv(gym.Env):
     """A tabletop memory task. Observations: RGB per camera (uint8 HxWx3) and proprioception."""
