@@ -52,10 +52,13 @@ def parallel_readouts(policy, batch):
     return outs["pred"].unflatten(-1, (c.horizon, c.action_dim)) * policy.action_std + policy.action_mean
 
 
-@pytest.mark.parametrize("attention", ["topk", "full", "none"])
-def test_streaming_equals_parallel(attention):
+@pytest.mark.parametrize("attention,options", [
+    ("topk", {}), ("full", {}), ("none", {}),
+    ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
+])
+def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(attention=attention)).eval()
+    policy = HaloPolicy(tiny_config(attention=attention, **options)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
     with torch.no_grad():
@@ -68,7 +71,20 @@ def test_streaming_equals_parallel(attention):
                K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][b:b + 1, s - 1] if s else None}
         chunk = policy.predict_action_chunk(obs)
         torch.testing.assert_close(chunk[0], parallel[b, s], atol=2e-5, rtol=1e-4)
-    assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * 3
+    assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * policy.config.entries_per_stride
+
+
+def test_switched_off_inputs_have_no_effect():
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(use_velocity=False, use_time=False)).eval()
+    batch = random_episode_batch()
+    other = {**batch, K.PROPRIO: batch[K.PROPRIO].clone(), K.QUERY_STEPS: batch[K.QUERY_STEPS] + 40}
+    other[K.PROPRIO][..., 3:6] += 5.0  # hand velocity
+    other[K.QUERY_PROPRIO] = other[K.PROPRIO]
+    with torch.no_grad():
+        torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, other))
+        other[K.PROPRIO][..., 0] += 1.0  # hand position still counts
+        assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, other))
 
 
 def test_memory_changes_the_prediction_and_no_memory_ignores_it():

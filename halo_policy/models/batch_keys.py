@@ -14,3 +14,12 @@ QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query see
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
 TARGET_MASK = "target_mask"  # (B, Q, H) bool, False past the episode's end or on padding
 ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since the previous query
+# VQA co-training (optional; present when the batch carries questions): V questions per episode
+VQA_FEATURES = "vqa_features"  # (B, V, C, n, f) the observation at each question's frame
+VQA_PROPRIO = "vqa_proprio"  # (B, V, P)
+VQA_STEPS = "vqa_steps"  # (B, V) control step of each question's frame
+VQA_STRIDES = "vqa_strides"  # (B, V) = VQA_STEPS // stride
+VQA_QUESTION = "vqa_question"  # (B, V, L) Qwen3 ids of the question (in place of the instruction)
+VQA_QUESTION_MASK = "vqa_question_mask"  # (B, V, L) bool
+VQA_ANSWER = "vqa_answer"  # (B, V, La) compact answer-vocabulary indices ending in EOS
+VQA_ANSWER_MASK = "vqa_answer_mask"  # (B, V, La) bool, False on padding (and for absent questions)

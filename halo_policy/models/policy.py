@@ -21,7 +21,11 @@ from torch import nn
 
 from halo_policy.models import batch_keys as K
 from halo_policy.models.attention import attention_names
+from halo_policy.models.text_head import TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer
+
+# where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
+PROPRIO_VELOCITY = (3, 4, 5)
 
 
 @dataclass
@@ -45,6 +49,14 @@ class PolicyConfig:
     text_buckets: int = 8192  # Qwen3 ids hashed into this many learned embeddings
     max_text_tokens: int = 48
     dropout: float = 0.1
+    # inputs that can become shortcuts in imitation (a policy that copies its own recent motion or
+    # keys its behaviour on the clock instead of on what it sees); each can be switched off
+    use_velocity: bool = True  # hand velocity in the proprioception
+    use_time: bool = True  # time-step embeddings on entries and query tokens
+    action_entries: bool = True  # one memory entry per stride for the executed actions
+    # VQA text head (models/text_head.py): 0 = none; else the size of the answer vocabulary
+    answer_vocab: int = 0
+    max_answer_tokens: int = 24  # a pixel box "[12, 30, 20, 41]" is 16 Qwen3 tokens
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -55,12 +67,15 @@ class PolicyConfig:
         if self.horizon < self.stride:
             raise ValueError(f"PolicyConfig.horizon ({self.horizon}) must cover a stride ({self.stride}): "
                              "the closed loop executes `stride` actions of each chunk")
+        if not self.use_velocity and self.proprio_dim <= max(PROPRIO_VELOCITY):
+            raise ValueError(f"PolicyConfig.use_velocity=False drops proprio dims {PROPRIO_VELOCITY}, "
+                             f"but proprio_dim is {self.proprio_dim}")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
     @property
     def entries_per_stride(self) -> int:
-        return self.num_cameras + 1
+        return self.num_cameras + int(self.action_entries)
 
     @property
     def tokens_per_step(self) -> int:
@@ -134,6 +149,13 @@ class HaloPolicy(nn.Module):
         for name, dim in (("action", c.action_dim), ("proprio", c.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
+        self.text_head = None
+        if c.answer_vocab:
+            self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
+            self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
+        keep = torch.ones(c.proprio_dim)
+        keep[list(PROPRIO_VELOCITY)] = 0.0
+        self.register_buffer("proprio_keep", keep, persistent=False)
         self.reset()
 
     # --- normalisation ---------------------------------------------------------------------------
@@ -148,15 +170,22 @@ class HaloPolicy(nn.Module):
     def _norm(self, x, kind):
         return (x - getattr(self, f"{kind}_mean")) / getattr(self, f"{kind}_std")
 
+    def _proprio_in(self, proprio):
+        x = self._norm(proprio, "proprio")
+        if not self.config.use_velocity:
+            x = x * self.proprio_keep
+        return x
+
     # --- embeddings ------------------------------------------------------------------------------
     def _time(self, steps):
-        return self.time_proj(time_embedding(steps, self.config.d_model))
+        emb = self.time_proj(time_embedding(steps, self.config.d_model))
+        return emb if self.config.use_time else torch.zeros_like(emb)
 
     def embed_observations(self, features, proprio, steps):
         """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d)."""
         C = self.config.num_cameras
         cams = torch.stack([self.pool(features[..., i, :, :], i) for i in range(C)], dim=-2)
-        extra = self.proprio_mlp(self._norm(proprio, "proprio")) + self._time(steps)
+        extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 
     def embed_actions(self, actions, steps):
@@ -175,28 +204,68 @@ class HaloPolicy(nn.Module):
         return self.action_head(readout).unflatten(-1, (c.horizon, c.action_dim))
 
     # --- training ----------------------------------------------------------------------------------
-    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+    def _memory(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The episodes' memory entries (B, N, d) and their validity (B, N), in time order."""
         c = self.config
         feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
         B, Fr = proprio.shape[:2]
-        frame_steps = torch.arange(Fr, device=proprio.device) * c.stride
-        frame_steps = frame_steps.expand(B, Fr)
-        obs_emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
-        act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
-        entries = torch.cat([obs_emb, act_emb[:, :, None]], dim=2).flatten(1, 2)  # (B, F*(C+1), d)
+        frame_steps = (torch.arange(Fr, device=proprio.device) * c.stride).expand(B, Fr)
+        emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
+        if c.action_entries:
+            act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
+            emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
         valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
-        q = batch[K.QUERY_STRIDES]  # (B, Q)
+        return emb.flatten(1, 2), entry_valid
+
+    def _question_steps(self, batch: dict) -> torch.Tensor:
+        """Step tokens (B, V, T, d) of the questions: their frame's observation, the question in place
+        of the instruction."""
+        B, V = batch[K.VQA_STEPS].shape
+        question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
+        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
+        return self.step_tokens(obs, question.view(B, V, -1), batch[K.VQA_STEPS])
+
+    def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+        """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
+        Action queries and questions share one pass over the memory."""
+        c = self.config
+        entries, entry_valid = self._memory(batch)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, d)
         q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps)  # (B, Q, T, d)
-        out = self.backbone(entries, steps, c.entries_per_stride, q, entry_valid)
-        pred = self.actions_from(out[:, :, -1])  # (B, Q, H, A), normalised
+        strides = batch[K.QUERY_STRIDES]
+        Q = steps.shape[1]
+        has_vqa = K.VQA_ANSWER in batch and self.text_head is not None
+        if has_vqa:  # questions ride along as extra queries
+            steps = torch.cat([steps, self._question_steps(batch)], dim=1)
+            strides = torch.cat([strides, batch[K.VQA_STRIDES]], dim=1)
+        out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid)
+        pred = self.actions_from(out[:, :Q, -1])  # (B, Q, H, A), normalised
         target = self._norm(batch[K.TARGET_ACTIONS], "action")
         mask = batch[K.TARGET_MASK][..., None].float()
-        loss = (F.l1_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * c.action_dim).clamp_min(1)
-        return loss, {"l1": float(loss.detach())}
+        l1 = (F.l1_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * c.action_dim).clamp_min(1)
+        loss = il_weight * l1
+        metrics = {"l1": float(l1.detach())}
+        if has_vqa:
+            answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
+            ce, acc = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)
+            loss = loss + vqa_weight * ce
+            metrics |= {"vqa_ce": float(ce.detach()), "vqa_token_acc": float(acc)}
+        return loss, metrics
+
+    @torch.no_grad()
+    def answer(self, batch: dict) -> torch.Tensor:
+        """Greedy answers to the batch's questions -> (B, V, max_answer_tokens) compact indices
+        (`AnswerVocabulary.decode` with `answer_ids` turns them into text)."""
+        if self.text_head is None:
+            raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
+        entries, entry_valid = self._memory(batch)
+        out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
+                            batch[K.VQA_STRIDES], entry_valid)
+        B, V = batch[K.VQA_STEPS].shape
+        return self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
 
     # --- closed loop -------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -214,7 +283,9 @@ class HaloPolicy(nn.Module):
         if self.state is None:
             self.state = self.backbone.new_state()
         B = obs[K.PROPRIO].shape[0]
-        if self._pending_obs is not None and c.use_memory:
+        if self._pending_obs is not None and c.use_memory and not c.action_entries:
+            self.state = self.backbone.append_entries(self.state, self._pending_obs)
+        elif self._pending_obs is not None and c.use_memory:
             since = obs.get(K.ACTIONS_SINCE)
             if since is None or tuple(since.shape) != (B, c.stride, c.action_dim):
                 raise ValueError(f"obs[{K.ACTIONS_SINCE!r}] must hold the {c.stride} actions executed since the "

@@ -34,6 +34,8 @@ class EpisodeArrays:
     frame_steps: np.ndarray | None = None  # (F,) control step of each frame; None: every stride
     stride: int = 8
     augmented: list = field(default_factory=list)  # photometrically augmented copies of `features`
+    # VQA co-training: (frame index, question Qwen3 ids, answer indices ending in EOS) per question
+    vqa: list = field(default_factory=list)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -99,11 +101,12 @@ def normalization_stats(episodes) -> dict[str, np.ndarray]:
 
 
 def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, queries: int,
-               proprio_noise: float = 0.0, strided_queries: bool = False, augment: bool = False
-               ) -> dict[str, torch.Tensor]:
+               proprio_noise: float = 0.0, strided_queries: bool = False, augment: bool = False,
+               questions: int = 0) -> dict[str, torch.Tensor]:
     """Pad the episodes to a common number of memory strides and pick up to `queries` query steps
     each, among all recorded frames (or only the stride's, as in closed loop, if `strided_queries`).
-    `augment` draws each episode's features from its clean or augmented copies."""
+    `augment` draws each episode's features from its clean or augmented copies. `questions` > 0
+    also draws that many of each episode's VQA pairs (`add_vqa_keys`)."""
     B = len(episodes)
     Fm = max(e.num_frames for e in episodes)
     _, C, n, f = episodes[0].features.shape
@@ -121,12 +124,15 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     q_steps = np.zeros((B, Q), np.int64)
     targets = np.zeros((B, Q, horizon, A), np.float32)
     tmask = np.zeros((B, Q, horizon), bool)
+    sources, noisy_all = [], []
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
         noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
         source = e.features
         if augment and e.augmented:
             source = ([e.features] + e.augmented)[rng.integers(len(e.augmented) + 1)]
+        sources.append(source)
+        noisy_all.append(noisy)
         feats[b, :Fe] = source[e.memory_frames]
         proprio[b, :Fe] = noisy[e.memory_frames]
         padded = np.zeros((Fe * stride + horizon, A), np.float32)
@@ -143,9 +149,41 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         for j, t0 in enumerate(q_steps[b]):
             targets[b, j] = padded[t0: t0 + horizon]
             tmask[b, j] = np.arange(t0, t0 + horizon) < T
-    return {K.FEATURES: torch.from_numpy(feats), K.PROPRIO: torch.from_numpy(proprio),
+    batch = {K.FEATURES: torch.from_numpy(feats), K.PROPRIO: torch.from_numpy(proprio),
             K.STRIDE_ACTIONS: torch.from_numpy(stride_actions), K.FRAME_VALID: torch.from_numpy(valid),
             K.TEXT: torch.from_numpy(text), K.TEXT_MASK: torch.from_numpy(text_mask),
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
+    if questions:
+        add_vqa_keys(batch, episodes, sources, noisy_all, rng, stride, questions)
+    return batch
+
+
+def add_vqa_keys(batch: dict, episodes, sources, proprios, rng: np.random.Generator, stride: int, V: int) -> None:
+    """Add `V` questions per episode (drawn with replacement from its pairs; masked out where an
+    episode has none) at their frames, from the same feature source as the episode's memory."""
+    B = len(episodes)
+    _, C, n, f = episodes[0].features.shape
+    picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=V)] if e.vqa else [] for e in episodes]
+    Lq = max([len(q) for p in picks for _, q, _ in p] or [1])
+    La = max([len(a) for p in picks for _, _, a in p] or [1])
+    feats = np.zeros((B, V, C, n, f), np.float32)
+    proprio = np.zeros((B, V, proprios[0].shape[-1]), np.float32)
+    steps = np.zeros((B, V), np.int64)
+    question = np.zeros((B, V, Lq), np.int64)
+    qmask = np.zeros((B, V, Lq), bool)
+    answer = np.zeros((B, V, La), np.int64)
+    amask = np.zeros((B, V, La), bool)
+    qmask[..., 0] = True  # an absent question still needs one visible token
+    for b, (e, pick) in enumerate(zip(episodes, picks)):
+        for v, (frame, q, a) in enumerate(pick):
+            feats[b, v] = sources[b][frame]
+            proprio[b, v] = proprios[b][frame]
+            steps[b, v] = e.frame_steps[frame]
+            question[b, v, :len(q)], qmask[b, v, :len(q)] = q, True
+            answer[b, v, :len(a)], amask[b, v, :len(a)] = a, True
+    batch |= {K.VQA_FEATURES: torch.from_numpy(feats), K.VQA_PROPRIO: torch.from_numpy(proprio),
+              K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
+              K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
+              K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask)}
