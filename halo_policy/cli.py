@@ -65,18 +65,31 @@ def _cmd_encode(args) -> None:
     print(format_encode_summary(summary))
 
 
+def _cmd_eval_vqa(args) -> None:
+    from halo_policy.eval.vqa import evaluate_vqa, format_vqa_eval
+
+    result = evaluate_vqa(args.run, args.data, args.vqa, progress=not args.no_progress)
+    print(format_vqa_eval(result))
+    out = Path(args.out) if args.out else Path(args.run) / "eval_vqa.json"
+    _write_json(out, result)
+    print(f"written to {out}")
+
+
 def _cmd_train(args) -> None:
     from halo_policy.train.loop import TrainSpec, dist_info, train
 
     _require_dataset(args.data)
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
-                                   ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
+                                   ("batch_size", args.batch_size), ("seed", args.seed),
+                                   ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule))
+                 if v is not None}
     policy_overrides = _parse_options(args.policy_option)
     if args.k is not None:
         policy_overrides["k"] = args.k
     spec = TrainSpec(data=Path(args.data), out=Path(args.out), policy=args.policy, preset=args.preset,
                      backbone=args.backbone, backbone_weights=args.weights, resume=args.resume,
-                     progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides)
+                     progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides,
+                     vqa=None if args.vqa is None else Path(args.vqa))
     result = train(spec)
     if dist_info()[0] == 0:
         _print_table(("run", "policy", "epochs", "steps", "best val l1", "best epoch", "minutes", "stop"),
@@ -96,6 +109,23 @@ def _cmd_eval(args) -> None:
     print(format_eval(result))
     _write_json(args.out, result)
     print(f"written to {args.out}")
+
+
+def _cmd_vqa(args) -> None:
+    from halo_policy.vqa import LLMConfig, VQASpec, format_summary, generate_vqa
+
+    _require_dataset(args.data)
+    llm = LLMConfig(model=args.model, judge_model=args.judge_model, base_url=args.base_url,
+                    api_key_env=args.api_key_env, max_tokens=args.max_tokens,
+                    frames_per_request=args.frames_per_request, context_frames=args.context_frames,
+                    concurrency=args.concurrency, max_attempts=args.max_attempts,
+                    response_format=args.response_format, cache_dir=Path(args.cache) if args.cache else None)
+    spec = VQASpec(data=Path(args.data), out=Path(args.out), backend=args.backend, seed=args.seed,
+                   questions_per_episode=args.questions_per_episode, episodes=args.episodes,
+                   summary=Path(args.summary) if args.summary else None, llm=llm)
+    summary = generate_vqa(spec)
+    print(format_summary(summary))
+    print(f"pairs written to {spec.out}, summary to {spec.summary_path}")
 
 
 def _cmd_run(args) -> None:
@@ -211,8 +241,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a PolicyConfig field, e.g. d_model=64 (repeatable)")
     t.add_argument("--backbone", default="efficientnet_lite0")
     t.add_argument("--weights", default=None)
+    t.add_argument("--vqa", default=None, help="question file from `halo vqa`: co-train the text head")
+    t.add_argument("--vqa-weight", type=float, help="lambda of L_IL + lambda * L_VQA (0: HALO w/o VQA)")
+    t.add_argument("--vqa-schedule", choices=("cotrain", "pretrain"),
+                   help="cotrain (mixed batches, default) or pretrain: VQA alone first, then imitation")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=_cmd_train)
+
+    ev_q = sub.add_parser("eval-vqa", help="answer accuracy of a co-trained run on held-out episodes")
+    ev_q.add_argument("--run", required=True)
+    ev_q.add_argument("--data", default=None, help="defaults to the run's dataset (its validation episodes)")
+    ev_q.add_argument("--vqa", default=None, help="defaults to the run's question file")
+    ev_q.add_argument("--out", default=None, help="results JSON (default: RUN/eval_vqa.json)")
+    ev_q.add_argument("--no-progress", action="store_true")
+    ev_q.set_defaults(fn=_cmd_eval_vqa)
 
     ev = sub.add_parser("eval", help="closed-loop evaluation of a trained run")
     ev.add_argument("--run", required=True)
@@ -223,6 +265,29 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)
+
+    q = sub.add_parser("vqa", help="generate and judge question-answer pairs about a dataset's episodes")
+    q.add_argument("--data", required=True)
+    q.add_argument("--out", required=True, help="question file (JSON lines; gzip when it ends in .gz)")
+    q.add_argument("--backend", default="offline", choices=("offline", "openai"))
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--questions-per-episode", type=int, default=800,
+                   help="query frames drawn per episode, one question each (default 800)")
+    q.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
+    q.add_argument("--summary", default=None, help="summary JSON (default: <out stem>.summary.json)")
+    q.add_argument("--model", default="gpt-4o-mini", help="openai: the question writer")
+    q.add_argument("--judge-model", default=None, help="openai: the judge (default: --model; the paper used gpt-4o)")
+    q.add_argument("--base-url", default=None, help="openai: an OpenAI-compatible server, e.g. http://127.0.0.1:8080/v1")
+    q.add_argument("--api-key-env", default="OPENAI_API_KEY", help="openai: environment variable holding the key")
+    q.add_argument("--max-tokens", type=int, default=1024)
+    q.add_argument("--frames-per-request", type=int, default=8, help="openai: QUERY-FRAME INDEXES per request")
+    q.add_argument("--context-frames", type=int, default=None,
+                   help="openai: per-frame lines shown, the last N up to the query frames (default: all)")
+    q.add_argument("--concurrency", type=int, default=4, help="openai: requests in flight at once")
+    q.add_argument("--max-attempts", type=int, default=2, help="openai: tries per request when a reply is malformed")
+    q.add_argument("--response-format", default="json_object", choices=("json_object", "json_schema", "none"))
+    q.add_argument("--cache", default=None, help="openai: request cache directory (default: .vqa_cache beside --out)")
+    q.set_defaults(fn=_cmd_vqa)
 
     r = sub.add_parser("run", help="the main job on a preset (for now: demonstrations for every task)")
     r.add_argument("--preset", default="quick", choices=PRESETS)

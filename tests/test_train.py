@@ -109,3 +109,42 @@ def test_ddp_two_processes_keep_equal_weights(data, tmp_path):
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["world_size"] == 2 and summary["ranks_equal"] is True
     assert Path(out / ckpt.BEST).is_file()
+
+
+@pytest.fixture(scope="module")
+def questions(data, tmp_path_factory):
+    from halo_policy.vqa.generate import VQASpec, generate_vqa
+
+    out = tmp_path_factory.mktemp("vqa") / "q.jsonl.gz"
+    generate_vqa(VQASpec(data=data, out=out, questions_per_episode=60))
+    return out
+
+
+@pytest.mark.parametrize("schedule", ["cotrain", "pretrain"])
+def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, schedule):
+    from halo_policy.eval.vqa import evaluate_vqa
+
+    out = tmp_path / "run"
+    result = train(TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=TINY,
+                             train_overrides=FAST | {"epochs": 2, "vqa_schedule": schedule, "vqa_pretrain_epochs": 1,
+                                                     "vqa_questions": 4}))
+    assert result["epochs"] == 2  # pretraining never stops early: imitation had not started
+    config = json.loads((out / ckpt.CONFIG).read_text())
+    assert config["policy"]["answer_vocab"] > 1 and config["vqa"] == str(questions.resolve())
+    policy, _ = ckpt.load_policy(out)
+    assert policy.text_head is not None and int(policy.answer_ids[1]) >= 0
+    scores = evaluate_vqa(out, progress=False)
+    assert scores["episodes"] == config["data"]["val_episodes"] and scores["pairs"] > 0
+    assert set(scores["families"]) <= {"counting", "location", "events", "time_frame", "relation"}
+    assert all(isinstance(a["predicted"], str) for a in scores["answers"])
+
+
+def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(data, other)
+    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=5, out=other), progress=False)
+    with pytest.raises(ValueError, match="another dataset"):
+        train(TrainSpec(data=other, out=tmp_path / "run", progress=False, vqa=questions, policy_overrides=TINY,
+                        train_overrides=FAST | {"epochs": 1}))

@@ -56,7 +56,7 @@ class PolicyConfig:
     action_entries: bool = True  # one memory entry per stride for the executed actions
     # VQA text head (models/text_head.py): 0 = none; else the size of the answer vocabulary
     answer_vocab: int = 0
-    max_answer_tokens: int = 24  # a pixel box "[12, 30, 20, 41]" is 16 Qwen3 tokens
+    max_answer_tokens: int = 24  # decoder length; training sets it from the question file
 
     def __post_init__(self):
         if self.attention not in attention_names():

@@ -155,17 +155,17 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
-    if questions:
-        add_vqa_keys(batch, episodes, sources, noisy_all, rng, stride, questions)
+    if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
+        picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
+        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride)
     return batch
 
 
-def add_vqa_keys(batch: dict, episodes, sources, proprios, rng: np.random.Generator, stride: int, V: int) -> None:
-    """Add `V` questions per episode (drawn with replacement from its pairs; masked out where an
-    episode has none) at their frames, from the same feature source as the episode's memory."""
-    B = len(episodes)
+def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int) -> None:
+    """Add the questions `picks[b]` ((frame, question ids, answer indices) each) of every episode,
+    at their frames, from the same feature source as the episode's memory."""
+    B, V = len(episodes), max(1, max(len(p) for p in picks))
     _, C, n, f = episodes[0].features.shape
-    picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=V)] if e.vqa else [] for e in episodes]
     Lq = max([len(q) for p in picks for _, q, _ in p] or [1])
     La = max([len(a) for p in picks for _, _, a in p] or [1])
     feats = np.zeros((B, V, C, n, f), np.float32)

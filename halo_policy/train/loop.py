@@ -11,6 +11,7 @@ each rank draws its own batches; rank 0 validates, logs and writes checkpoints.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -24,6 +25,9 @@ from tqdm import tqdm
 
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.dataset import load_episodes, make_batch, normalization_stats, split_episodes
+
+
+VQA_SCHEDULES = ("cotrain", "pretrain")
 
 
 @dataclass
@@ -41,11 +45,20 @@ class TrainConfig:
     grad_clip: float = 1.0
     max_minutes: float = 0.0  # > 0: stop after this much training time (checkpointed like the end)
     seed: int = 0
+    # VQA co-training (with TrainSpec.vqa): L = L_IL + vqa_weight * L_VQA; 0 is "HALO w/o VQA"
+    vqa_weight: float = 0.1
+    vqa_questions: int = 8  # questions per episode in a batch, alongside its action queries
+    vqa_schedule: str = "cotrain"  # or "pretrain": VQA alone for vqa_pretrain_epochs, then IL alone
+    vqa_pretrain_epochs: int = 50
 
     def __post_init__(self):
         for name in ("lr", "batch_size", "epochs", "queries_per_episode"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.vqa_schedule not in VQA_SCHEDULES:
+            raise ValueError(f"TrainConfig.vqa_schedule must be one of {VQA_SCHEDULES}, got {self.vqa_schedule!r}")
+        if self.vqa_weight < 0:
+            raise ValueError(f"TrainConfig.vqa_weight must be >= 0, got {self.vqa_weight}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
 
@@ -70,6 +83,7 @@ class TrainSpec:
     progress: bool = True
     train_overrides: dict = field(default_factory=dict)
     policy_overrides: dict = field(default_factory=dict)
+    vqa: Path | None = None  # question file from `halo vqa` (co-training)
 
 
 def dist_info() -> tuple[int, int]:
@@ -93,9 +107,18 @@ def _lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def train_step(model, batch, optimizer, scheduler, grad_clip: float) -> dict:
+def loss_weights(cfg: TrainConfig, epoch: int) -> tuple[float, float]:
+    """(il_weight, vqa_weight) at `epoch`: co-training mixes both; pretrain-then-finetune answers
+    questions alone first, then imitates alone."""
+    if cfg.vqa_schedule == "pretrain":
+        return (0.0, 1.0) if epoch < cfg.vqa_pretrain_epochs else (1.0, 0.0)
+    return 1.0, cfg.vqa_weight
+
+
+def train_step(model, batch, optimizer, scheduler, grad_clip: float, il_weight: float = 1.0,
+               vqa_weight: float = 0.0) -> dict:
     model.train()
-    loss, metrics = model(batch)
+    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
@@ -132,6 +155,8 @@ def train(spec: TrainSpec) -> dict:
         saved = ckpt.read_config(out)
         cfg = TrainConfig(**saved["train"])
         policy_cfg_dict = saved["policy"]
+        if saved.get("vqa") and spec.vqa is None:
+            spec = dataclasses.replace(spec, vqa=Path(saved["vqa"]))
         if saved["data"]["dir"] != str(Path(spec.data).resolve()):
             raise ValueError(f"--resume: {out} was trained on {saved['data']['dir']}, not {spec.data}")
     else:
@@ -161,10 +186,19 @@ def train(spec: TrainSpec) -> dict:
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+    vocab = None
+    if spec.vqa is not None:
+        from halo_policy.train.vqa_data import attach_vqa
+
+        vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens)
+        if not spec.resume:
+            policy_cfg = dataclasses.replace(policy_cfg, answer_vocab=len(vocab), max_answer_tokens=answer_tokens)
 
     torch.manual_seed(cfg.seed)
     model = HaloPolicy(policy_cfg)
     model.set_normalization(**normalization_stats(train_eps))
+    if vocab is not None:
+        model.answer_ids.copy_(torch.tensor(vocab.ids))
     steps_per_epoch = max(1, math.ceil(len(train_eps) / (cfg.batch_size * world)))
     total_steps = steps_per_epoch * cfg.epochs
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -188,6 +222,7 @@ def train(spec: TrainSpec) -> dict:
     if rank == 0 and not spec.resume:
         ckpt.write_config(out, {
             "policy": policy_cfg.to_dict(), "train": asdict(cfg),
+            "vqa": None if spec.vqa is None else str(Path(spec.vqa).resolve()),
             "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
                      "preset": manifest.get("preset"), "image_size": image_size,
                      "backbone": {"name": spec.backbone, "weights": spec.backbone_weights,
@@ -207,11 +242,14 @@ def train(spec: TrainSpec) -> dict:
         for _ in range(steps_per_epoch):
             idx = rng.choice(len(train_eps), size=min(cfg.batch_size, len(train_eps)), replace=False)
             batch = make_batch([train_eps[i] for i in idx], rng, policy_cfg.stride, policy_cfg.horizon,
-                               cfg.queries_per_episode, cfg.proprio_noise, augment=True)
-            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip)
+                               cfg.queries_per_episode, cfg.proprio_noise, augment=True,
+                               questions=cfg.vqa_questions if vocab is not None else 0)
+            il_w, vqa_w = loss_weights(cfg, state["epoch"]) if vocab is not None else (1.0, 0.0)
+            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w)
             state["step"] += 1
             if writer:
-                writer.add_scalar("train/l1", metrics["l1"], state["step"])
+                for name, value in metrics.items():
+                    writer.add_scalar(f"train/{name}", value, state["step"])
                 writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
         state["epoch"] += 1
         state["train_seconds"] = time.perf_counter() - started
@@ -226,7 +264,10 @@ def train(spec: TrainSpec) -> dict:
         _checkpoint(out, model, optimizer, scheduler, state, rank, world)
         bar.update()
         stop = None
-        if state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
+        pretraining = vocab is not None and loss_weights(cfg, state["epoch"] - 1)[0] == 0.0
+        if pretraining:  # imitation has not started: nothing to stop early on
+            state["best_val"], state["best_epoch"] = float("inf"), state["epoch"]
+        elif state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
             stop = "early_stop"
         elif cfg.max_minutes and state["train_seconds"] > cfg.max_minutes * 60:
             stop = "time_budget"
