@@ -42,12 +42,16 @@ with ``os.replace``, so a final ``.h5`` name never refers to a partially written
 
 from __future__ import annotations
 
+import gzip
+import io
 import json
 import os
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import IO, Any
 
 import h5py
 import numpy as np
@@ -221,18 +225,35 @@ def write_episode(directory: str | os.PathLike[str], index: int, episode: Episod
     return final
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+@contextmanager
+def atomic_writer(path: Path, gzip_level: int | None = None) -> Iterator[IO[str]]:
+    """A UTF-8 text stream to ``path`` that appears there only once complete and fsynced (tmp file in the
+    same folder, then ``os.replace``); gzip-compressed at ``gzip_level`` if given. On error nothing is left."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + TMP_SUFFIX)
     try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
+        with open(tmp, "wb") as raw:
+            # mtime=0 and no file name in the gzip header: the same text gives the same bytes
+            zipped = None if gzip_level is None else gzip.GzipFile(
+                filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=gzip_level)
+            text = io.TextIOWrapper(zipped or raw, encoding="utf-8", newline="\n")
+            yield text
+            text.flush()
+            text.detach()
+            if zipped is not None:
+                zipped.close()
+            raw.flush()
+            os.fsync(raw.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    with atomic_writer(path) as fh:
+        fh.write(text)
 
 
 # ----------------------------------------------------------------------------- reading
