@@ -1,0 +1,63 @@
+"""Stage (iii) offline: score each pair 1-5 for task alignment, correctness and memory dependence.
+
+The rubric follows the paper's filtering prompt, with one change the issue asks for: a question the
+query frame alone answers is rejected (score 2), not kept at 3.
+
+=====  ==========================================================================================
+score  when
+=====  ==========================================================================================
+5      correct, task-relevant, and what it asks about is out of view at the query frame (or past)
+4      correct, task-relevant, asks about something in view now but changed since (partly memory)
+2      "N/A", about a distractor, or answerable from the query frame's annotations alone
+1      the answer disagrees with the ground truth recomputed from the annotations
+=====  ==========================================================================================
+
+Pairs scoring >= :data:`KEEP_SCORE` are kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from halo_policy.vqa.describe import EpisodeDescription
+from halo_policy.vqa.families import NA, Question, format_events, memory_dependence, parse_answer, truth
+from halo_policy.vqa.tasks import TaskProfile
+
+KEEP_SCORE = 3
+
+
+@dataclass(frozen=True)
+class Judgement:
+    score: int
+    reason: str
+
+    @property
+    def kept(self) -> bool:
+        return self.score >= KEEP_SCORE
+
+
+def judge_pair(desc: EpisodeDescription, profile: TaskProfile, q: Question, query_frame: int,
+               answer: str) -> Judgement:
+    """Check ``answer`` (the text, as a model would read it) against the truth recomputed for ``q``."""
+    if answer.strip().upper() == NA:
+        return Judgement(2, "N/A: nothing to remember at this frame")
+    try:
+        stated = parse_answer(q.answer_type, answer)
+    except ValueError:
+        return Judgement(1, "the answer is not of the question's type")
+    expected = truth(desc, q)
+    if q.answer_type == "object":
+        expected = None if expected is None else profile.object_words(expected).lower()
+    elif q.answer_type == "events":
+        expected = None if expected is None else format_events(expected).lower()
+    if stated != expected:  # exact: our own answers must state the truth, not approximate it
+        return Judgement(1, "the answer disagrees with the annotations")
+    distractors = [o for o in q.objects if not profile.relevant(o)]
+    if distractors:
+        return Judgement(2, f"about a distractor ({', '.join(distractors)}), not useful for the task")
+    dependence = memory_dependence(desc, q, query_frame)
+    if dependence == 0:
+        return Judgement(2, "answerable from the query frame alone")
+    if dependence == 1:
+        return Judgement(4, "correct; partly memory-dependent (in view now, changed since)")
+    return Judgement(5, "correct, task-relevant, memory-dependent")

@@ -1,0 +1,209 @@
+"""Stage (ii) offline: questions and answers synthesised from the structured description, deterministically.
+
+Query frames are drawn uniformly, with replacement, over all of an episode's recorded frames (never
+biased to its start). Each draw asks ONE question: a family drawn uniformly, then what it asks about
+(camera, objects, the frame s <= t it refers to, an event) drawn at random, written with one of several
+phrasings. A draw repeating a question already asked at the same query frame, or finding nothing to
+ask, is dropped. The answer is computed from the description; "N/A" where there is none (the judge
+filters those, as the paper's did).
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from halo_policy.vqa.describe import EpisodeDescription
+from halo_policy.vqa.families import (
+    CAMERA_WORDS, FAMILIES, ORDINALS, Question, format_answer, memory_dependence, truth,
+)
+from halo_policy.vqa.tasks import TaskProfile
+
+DRAWS_PER_QUESTION = 4  # query frames drawn per wanted question before an episode is taken as exhausted
+AIM = 0.8  # chance that the writer aims at a memory-dependent, task-relevant question (see synthesize)
+AIM_TRIES = 4
+PAST_BIAS = 0.8  # chance that a question refers to a frame before the query frame
+VISIBLE_BIAS = 0.9  # location: chance of referring to a frame where the object is visible
+
+PHRASES: dict[str, tuple[str, ...]] = {
+    "visible_count": ("In the {cam} camera, how many {cat} were visible in frame {s}?",
+                      "How many {cat} could the {cam} camera see in frame {s}?",
+                      "Count the {cat} visible in the {cam} camera in frame {s}."),
+    "event_count": ("How many {what} by frame {s}?", "By frame {s}, how many {what}?",
+                    "Up to frame {s}, how many {what}?"),
+    "box": ("What was the location of the {obj} in frame {s} in the {cam} camera?",
+            "Where was the {obj} in the {cam} camera in frame {s}? Give its bounding box.",
+            "In frame {s}, what was the bounding box of the {obj} in the {cam} camera?"),
+    "boxes": ("What were the locations of all the {cat} in frame {s} in the {cam} camera?",
+              "Give the bounding boxes of all {cat} visible in the {cam} camera in frame {s}."),
+    "events_so_far": ("Which task events had happened up to frame {s}?",
+                      "Describe the task events up until frame {s}.",
+                      "What had happened in the task by frame {s}?"),
+    "event_time": ("When did {clause}?", "In which frames did {clause}?", "Between which frames did {clause}?"),
+    "phase": ("During which frames {clause}, up to frame {t}?", "Up to frame {t}, in which frames {clause}?"),
+    "left_right": ("In frame {s}, was the {a} to the left or to the right of the {b} in the {cam} camera?",
+                   "In the {cam} camera in frame {s}, was the {a} left or right of the {b}?"),
+    "above_below": ("In frame {s}, was the {a} above or below the {b} in the {cam} camera image?",
+                    "In the {cam} camera in frame {s}, was the {a} above or below the {b} in the image?"),
+    "nearest": ("In frame {s}, which {one} was closest to the {a} in the {cam} camera?",
+                "Which {one} was nearest to the {a} in the {cam} camera in frame {s}?"),
+}
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A synthesised question-answer pair, before judging."""
+
+    query_frame: int
+    question: Question
+    text: str
+    value: object
+    answer: str
+
+
+def _groups(desc: EpisodeDescription, profile: TaskProfile) -> dict[str, tuple[str, ...]]:
+    """Kinds of object with at least two members: stem -> names (``cover`` -> cover0, cover1)."""
+    out: dict[str, list[str]] = {}
+    for n in desc.object_names:
+        out.setdefault(profile.category(n), []).append(n)
+    return {k: tuple(v) for k, v in out.items() if len(v) >= 2}
+
+
+class _Sampler:
+    """Draws one Question for a query frame; ``None`` when the drawn family has nothing to ask there."""
+
+    def __init__(self, desc: EpisodeDescription, profile: TaskProfile, rng: random.Random) -> None:
+        self.desc, self.profile, self.rng = desc, profile, rng
+        self.groups = _groups(desc, profile)
+        self.draw: dict[str, Callable[[int], Question | None]] = {
+            "counting": self._counting, "location": self._location, "events": self._events,
+            "time_frame": self._time_frame, "relation": self._relation,
+        }
+
+    def pick(self, seq):
+        return seq[self.rng.randrange(len(seq))]
+
+    def _camera(self) -> str:
+        return self.pick(self.desc.cameras)
+
+    def _frame_upto(self, t: int) -> int:
+        """A frame s <= t, before t with probability PAST_BIAS: questions are about the past."""
+        return self.rng.randrange(t) if t and self.rng.random() < PAST_BIAS else self.rng.randrange(t + 1)
+
+    def _counting(self, t: int) -> Question | None:
+        counted = list(self.profile.counted.items())
+        if counted and (not self.groups or self.rng.random() < 0.5):
+            what, names = self.pick(counted)
+            return Question("counting", "event_count", self._frame_upto(t), events=names)
+        if not self.groups:
+            return None
+        stem = self.pick(sorted(self.groups))
+        return Question("counting", "visible_count", self._frame_upto(t), self._camera(), self.groups[stem])
+
+    def _location(self, t: int) -> Question | None:
+        cam = self._camera()
+        if self.groups and self.rng.random() < 0.3:
+            stem = self.pick(sorted(self.groups))
+            return Question("location", "boxes", self._frame_upto(t), cam, self.groups[stem])
+        name = self.pick(self.desc.object_names)
+        c, o = self.desc.camera_index(cam), self.desc.object_names.index(name)
+        seen = np.flatnonzero(self.desc.visible[: t + (t == 0 or self.rng.random() >= PAST_BIAS), c, o])
+        s = int(self.pick(seen)) if len(seen) and self.rng.random() < VISIBLE_BIAS else self._frame_upto(t)
+        return Question("location", "box", s, cam, (name,))
+
+    def _events(self, t: int) -> Question | None:
+        return Question("events", "events_so_far", self._frame_upto(t)) if self.desc.events else None
+
+    def _time_frame(self, t: int) -> Question | None:
+        present = {e.name for e in self.desc.events}
+        phases = [p for p in self.profile.phases if p.start in present]
+        if phases and self.rng.random() < 0.5:
+            p = self.pick(phases)
+            return Question("time_frame", "phase", t, events=(p.start,) + ((p.end,) if p.end else ()))
+        if not self.desc.events:
+            return None
+        i = self.rng.randrange(len(self.desc.events))
+        name = self.desc.events[i].name
+        occurrence = sum(e.name == name for e in self.desc.events[:i])
+        return Question("time_frame", "event_time", t, events=(name,), occurrence=occurrence)
+
+    def _relation(self, t: int) -> Question | None:
+        s, cam = self._frame_upto(t), self._camera()
+        in_view = self.desc.visible_names(s, cam)
+        if len(in_view) < 2:
+            return None
+        groups = [g for g in sorted(self.groups) if sum(m in in_view for m in self.groups[g]) >= 2]
+        if groups and self.rng.random() < 0.4:
+            stem = self.pick(groups)
+            anchors = [n for n in in_view if n not in self.groups[stem]]
+            if anchors:
+                return Question("relation", "nearest", s, cam, (self.pick(anchors),) + self.groups[stem])
+        a, b = self.rng.sample(in_view, 2)
+        kind = "left_right" if self.rng.random() < 0.7 else "above_below"
+        return Question("relation", kind, s, cam, (a, b))
+
+
+def _occurrence_words(desc: EpisodeDescription, q: Question) -> str:
+    if sum(e.name == q.events[0] for e in desc.events) < 2:
+        return ""
+    nth = ORDINALS[q.occurrence] if q.occurrence < len(ORDINALS) else f"{q.occurrence + 1}th"
+    return f" for the {nth} time"
+
+
+def phrase(desc: EpisodeDescription, profile: TaskProfile, q: Question, t: int, template: str) -> str:
+    """Fill one phrasing template for ``q`` asked at query frame ``t``."""
+    words = profile.object_words
+    fields = {"s": q.frame, "t": t, "cam": CAMERA_WORDS.get(q.camera or "", q.camera or "")}
+    if q.kind in ("visible_count", "boxes"):
+        fields["cat"] = profile.category_words(profile.category(q.objects[0]))
+    elif q.kind == "event_count":
+        fields["what"] = next(w for w, names in profile.counted.items() if names == q.events)
+    elif q.kind == "box":
+        fields["obj"] = words(q.objects[0])
+    elif q.kind == "event_time":
+        fields["clause"] = profile.event_question(q.events[0]) + _occurrence_words(desc, q)
+    elif q.kind == "phase":
+        fields["clause"] = next(p.words for p in profile.phases if p.start == q.events[0])
+    elif q.kind == "nearest":
+        fields["a"], fields["one"] = words(q.objects[0]), profile.category_words(profile.category(q.objects[1]))[:-1]
+    elif q.kind in ("left_right", "above_below"):
+        fields["a"], fields["b"] = words(q.objects[0]), words(q.objects[1])
+    return template.format(**fields)
+
+
+def _worth_asking(desc: EpisodeDescription, profile: TaskProfile, q: Question, t: int) -> bool:
+    """What a question writer aims for: an answer exists, the task needs it, the query frame alone lacks it."""
+    return all(profile.relevant(o) for o in q.objects) and memory_dependence(desc, q, t) > 0
+
+
+def synthesize(desc: EpisodeDescription, profile: TaskProfile, num_questions: int,
+               rng: random.Random) -> list[Pair]:
+    """Up to ``num_questions`` distinct pairs for one episode (fewer when the episode runs out of them).
+
+    Like an LLM told to write memory questions, the writer aims: with probability :data:`AIM` it
+    redraws (family and all, up to :data:`AIM_TRIES` times) a question that is "N/A", about a distractor, or answered
+    by the query frame alone; otherwise, and when its tries run out, it keeps what it drew and leaves
+    the verdict to the judge.
+    """
+    sampler = _Sampler(desc, profile, rng)
+    seen: set[tuple[int, Question]] = set()
+    pairs: list[Pair] = []
+    for _ in range(num_questions * DRAWS_PER_QUESTION):
+        if len(pairs) == num_questions:
+            break
+        t = rng.randrange(desc.num_frames)
+        q = None
+        for _ in range(AIM_TRIES if rng.random() < AIM else 1):
+            q = sampler.draw[FAMILIES[rng.randrange(len(FAMILIES))]](t) or q
+            if q is not None and (t, q) not in seen and _worth_asking(desc, profile, q, t):
+                break
+        if q is None or (t, q) in seen:
+            continue
+        seen.add((t, q))
+        value = truth(desc, q)
+        text = phrase(desc, profile, q, t, sampler.pick(PHRASES[q.kind]))
+        pairs.append(Pair(t, q, text, value, format_answer(q, value, profile)))
+    return pairs

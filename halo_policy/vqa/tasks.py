@@ -1,0 +1,137 @@
+"""What the VQA pipeline knows about each task: a description, words for objects and events, relevance.
+
+This is the text a person would give a VLM with the task (the paper's "task description"), plus what
+the offline judge needs to score task alignment: which objects are distractors, which events are
+worth counting, and which intervals between two events are worth remembering. A task without a
+profile gets :data:`GENERIC`: every object relevant, event names turned into words.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from dataclasses import dataclass, field
+
+_TRAILING_DIGITS = re.compile(r"^(.*?)(\d+)$")
+
+
+@dataclass(frozen=True)
+class Phase:
+    """An interval between two events, e.g. the stove being on; ``end`` None: it lasts to the end."""
+
+    start: str
+    end: str | None
+    words: str  # fits "During which frames {words}?", e.g. "was the stove on"
+
+
+@dataclass(frozen=True)
+class TaskProfile:
+    description: str
+    stems: dict[str, str] = field(default_factory=dict)  # object-name stem -> words ("cube" -> "block")
+    distractors: tuple[str, ...] = ()  # stems of objects irrelevant to the task
+    events: dict[str, str] = field(default_factory=dict)  # event name (digits as {i}) -> "When did {...}?"
+    counted: dict[str, tuple[str, ...]] = field(default_factory=dict)  # "{...} by frame s" -> event names
+    phases: tuple[Phase, ...] = ()
+
+    # -- objects
+
+    def object_words(self, name: str) -> str:
+        """``cover1`` -> "cover 1", ``cube0`` -> "block 0", ``target`` -> "red block" (per profile)."""
+        stem, index = split_index(name)
+        words = self.stems.get(stem, stem.replace("_", " "))
+        return words if index is None else f"{words} {index}"
+
+    def category(self, name: str) -> str:
+        return split_index(name)[0]
+
+    def category_words(self, stem: str) -> str:
+        return self.stems.get(stem, stem.replace("_", " ")) + "s"
+
+    def relevant(self, name: str) -> bool:
+        return self.category(name) not in self.distractors
+
+    # -- events
+
+    def event_question(self, name: str) -> str:
+        """The clause after "When did", e.g. "the robot lift cover 1"; a humanised name as fallback."""
+        stem, index = split_index(name)
+        if name in self.events:
+            return self.events[name]
+        if index is not None and stem + "{i}" in self.events:
+            return self.events[stem + "{i}"].format(i=index)
+        return event_words(name)
+
+
+@functools.lru_cache(maxsize=4096)
+def split_index(name: str) -> tuple[str, int | None]:
+    m = _TRAILING_DIGITS.match(name)
+    return (m.group(1), int(m.group(2))) if m and m.group(1) else (name, None)
+
+
+def event_words(name: str) -> str:
+    """The concise form used in answers: ``lifted_cover1`` -> "lifted cover 1"."""
+    stem, index = split_index(name)
+    words = stem.strip("_").replace("_", " ")
+    return words if index is None else f"{words} {index}"
+
+
+GENERIC = TaskProfile(description="A robot manipulates objects on a table in front of an agent-view camera; "
+                                  "a second camera sits on its wrist.")
+
+PROFILES: dict[str, TaskProfile] = {
+    "RetrieveObject-v0": TaskProfile(
+        description=("A red block is shown on the table while covers hover above the possible places; the "
+                     "covers then come down and hide it. After a delay the robot must lift the cover that "
+                     "hides the red block and carry the block to the green mat. Lifting the wrong cover "
+                     "fails the task, so the robot must remember where the red block was. Other coloured "
+                     "blocks are distractors."),
+        stems={"target": "red block", "distractor": "distractor block"},
+        distractors=("distractor",),
+        events={"covers_lowered": "the covers come down over the red block",
+                "lifted_cover{i}": "the robot lift cover {i}"},
+        phases=(Phase("covers_lowered", None, "was the red block hidden under a cover"),),
+    ),
+    "ReturnToContainer-v0": TaskProfile(
+        description=("A block rests on one of three coloured plates. The robot picks it up, puts it in the "
+                     "sink, waits, then must put it back on the plate it came from. Once the block has "
+                     "left, nothing in view shows which plate that was, so the robot must remember it."),
+        events={"picked_from_plate": "the robot pick the block up from its plate",
+                "placed_in_sink": "the robot put the block in the sink",
+                "picked_from_sink": "the robot take the block out of the sink",
+                "placed_on_plate{i}": "the robot put the block on plate {i}"},
+        phases=(Phase("picked_from_plate", "placed_in_sink", "was the robot carrying the block to the sink"),
+                Phase("placed_in_sink", "picked_from_sink", "was the block in the sink")),
+    ),
+    "StoreNObjects-v0": TaskProfile(
+        description=("Blocks stand on the table beside a tall-walled bin that hides its contents. The robot "
+                     "must put exactly N blocks (N is in the instruction) into the bin, then press the "
+                     "button. It cannot see how many are already inside, so it must count them."),
+        stems={"cube": "block"},
+        events={"stored_block": "the robot put a block in the bin",
+                "button_pressed": "the robot press the button"},
+        counted={"blocks had been put in the bin": ("stored_block",)},
+    ),
+    "HeatStove-v0": TaskProfile(
+        description=("The robot presses the button to turn the stove on, lets it heat for T minutes (T is in "
+                     "the instruction) and presses the button again to turn it off. The burner does not "
+                     "show how long it has been on, so the robot must remember when it turned it on."),
+        events={"stove_on": "the stove turn on", "stove_off": "the stove turn off"},
+        phases=(Phase("stove_on", "stove_off", "was the stove on"),),
+    ),
+    "CollabStore-v0": TaskProfile(
+        description=("A partner gripper puts one to three purple blocks into an opaque bin and leaves. The "
+                     "robot must add purple blocks from its own pile until the bin holds the total in the "
+                     "instruction, then add the green block. It must remember how many the partner stored."),
+        stems={"pblock": "partner block", "rblock": "purple block", "green": "green block"},
+        events={"partner_stored_block": "the partner put a purple block in the bin",
+                "partner_gone": "the partner leave",
+                "robot_stored_block": "the robot put a purple block in the bin",
+                "green_stored": "the robot put the green block in the bin"},
+        counted={"purple blocks had the partner put in the bin": ("partner_stored_block",),
+                 "purple blocks were in the bin": ("partner_stored_block", "robot_stored_block")},
+    ),
+}
+
+
+def profile_for(task: str) -> TaskProfile:
+    return PROFILES.get(task, GENERIC)
