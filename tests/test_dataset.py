@@ -71,3 +71,17 @@ def test_photometric_copies_are_seeded_and_used_only_when_augmenting():
     drawn = {float(make_batch([ep], np.random.default_rng(s), 8, H, queries=5, augment=True)[K.FEATURES].max()) > 999
              for s in range(8)}
     assert drawn == {True, False}  # both the clean features and the copy are drawn
+
+
+def test_binary_action_dims_are_found_in_the_data():
+    from halo_policy.train.dataset import binary_action_dims
+
+    class E:
+        def __init__(self, a):
+            self.actions = a
+
+    a = np.zeros((5, 4), np.float32)
+    a[:, 0] = np.linspace(-1, 1, 5)
+    a[:, 3] = [1, -1, -1, 1, 1]
+    a[:, 2] = 1.0
+    assert binary_action_dims([E(a), E(a)]) == (2, 3)

@@ -104,3 +104,19 @@ def test_retrieve_object_k_is_configurable():
     outcomes = [run_expert(env, s)["success"] for s in range(3)]
     assert sum(outcomes) >= 2
     assert env.task.hidden["num_slots"] == 3
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_demonstration_runs_past_success_to_the_end_of_the_script(task, episodes):
+    ep = episodes[task][0]
+    env = make_env(task, "quick")
+    env.reset(seed=SEED0)
+    first_success = None
+    for i, action in enumerate(ep.actions):
+        _, _, terminated, _, info = env.step(action)
+        if info["success"] and first_success is None:
+            first_success = i
+    env.close()
+    assert ep.success and first_success is not None
+    # the expert's release and retreat after the first successful step are recorded too
+    assert first_success < len(ep.actions) - 3, (first_success, len(ep.actions))

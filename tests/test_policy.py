@@ -155,3 +155,16 @@ def test_topk_keys_outside_the_selection_receive_gradient():
 def test_unknown_attention_name_is_refused():
     with pytest.raises(ValueError, match="window_of_doom"):
         tiny_config(attention="window_of_doom")
+
+
+def test_binary_action_dims_are_executed_as_signs():
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(binary_actions=[3])).eval()
+    batch = random_episode_batch()
+    obs = {K.FEATURES: batch[K.FEATURES][:1, 0], K.PROPRIO: batch[K.PROPRIO][:1, 0],
+           K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1]}
+    chunk = policy.predict_action_chunk(obs)
+    assert set(chunk[..., 3].unique().tolist()) <= {-1.0, 1.0}
+    assert len(chunk[..., 0].unique()) > 2  # the others stay continuous
+    with pytest.raises(ValueError, match="binary_actions"):
+        tiny_config(binary_actions=[4])

@@ -56,7 +56,10 @@ def _record(env, env_id, seed, preset, reactive, frame_every) -> Episode:
         actions.append(action)
         obs, _, terminated, truncated, info = env.step(action)
         step += 1
-        done = terminated or truncated or (expert.done and step % frame_every == 0)
+        # success does not end a demonstration: the expert finishes its script (lets go, backs off),
+        # so the policy is taught the release as well as the approach; a failure or the time limit does
+        failed = terminated and not info["success"]
+        done = failed or truncated or (expert.done and step % frame_every == 0)
     task = env.task
     return Episode(
         task=env_id, preset=preset, seed=int(seed), instruction=task.instruction(),

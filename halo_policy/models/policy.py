@@ -54,6 +54,9 @@ class PolicyConfig:
     use_velocity: bool = True  # hand velocity in the proprioception
     use_time: bool = True  # time-step embeddings on entries and query tokens
     action_entries: bool = True  # one memory entry per stride for the executed actions
+    # action dims the data only ever sets to -1 or +1 (a gripper command): the closed loop executes
+    # the sign of the prediction, since a regressed value between the two is a half-closed gripper
+    binary_actions: tuple[int, ...] = ()
     # VQA text head (models/text_head.py): 0 = none; else the size of the answer vocabulary
     answer_vocab: int = 0
     max_answer_tokens: int = 24  # decoder length; training sets it from the question file
@@ -70,6 +73,10 @@ class PolicyConfig:
         if not self.use_velocity and self.proprio_dim <= max(PROPRIO_VELOCITY):
             raise ValueError(f"PolicyConfig.use_velocity=False drops proprio dims {PROPRIO_VELOCITY}, "
                              f"but proprio_dim is {self.proprio_dim}")
+        self.binary_actions = tuple(int(i) for i in self.binary_actions)
+        if any(not 0 <= i < self.action_dim for i in self.binary_actions):
+            raise ValueError(f"PolicyConfig.binary_actions {self.binary_actions} must index the {self.action_dim} "
+                             "action dims")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -301,5 +308,8 @@ class HaloPolicy(nn.Module):
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps))
         self._pending_obs = obs_emb
         self._step += c.stride
-        pred = self.actions_from(out[:, -1])
-        return pred * self.action_std + self.action_mean
+        pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean
+        if c.binary_actions:
+            dims = list(c.binary_actions)
+            pred[..., dims] = torch.where(pred[..., dims] >= 0, 1.0, -1.0)
+        return pred

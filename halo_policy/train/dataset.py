@@ -100,6 +100,12 @@ def normalization_stats(episodes) -> dict[str, np.ndarray]:
             "proprio_mean": proprio.mean(0), "proprio_std": proprio.std(0)}
 
 
+def binary_action_dims(episodes) -> tuple[int, ...]:
+    """Action dims whose every value in the data is -1 or +1 (e.g. a gripper open/close command)."""
+    actions = np.concatenate([e.actions for e in episodes])
+    return tuple(int(i) for i in np.flatnonzero(np.all(np.isclose(np.abs(actions), 1.0), axis=0)))
+
+
 def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, queries: int,
                proprio_noise: float = 0.0, strided_queries: bool = False, augment: bool = False,
                questions: int = 0) -> dict[str, torch.Tensor]:

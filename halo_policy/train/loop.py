@@ -24,7 +24,8 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from halo_policy.train import checkpoint as ckpt
-from halo_policy.train.dataset import load_episodes, make_batch, normalization_stats, split_episodes
+from halo_policy.train.dataset import (binary_action_dims, load_episodes, make_batch, normalization_stats,
+                                       split_episodes)
 
 
 VQA_SCHEDULES = ("cotrain", "pretrain")
@@ -186,6 +187,8 @@ def train(spec: TrainSpec) -> dict:
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+    if not spec.resume and "binary_actions" not in spec.policy_overrides:
+        policy_cfg = dataclasses.replace(policy_cfg, binary_actions=binary_action_dims(episodes))
     vocab = None
     if spec.vqa is not None:
         from halo_policy.train.vqa_data import attach_vqa
