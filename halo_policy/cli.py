@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 PRESETS = ("quick", "paper")
-QUICK_EPISODES = 10  # per task, for `halo run --preset quick`
 
 
 def _cmd_envs(args) -> None:
@@ -129,26 +128,17 @@ def _cmd_vqa(args) -> None:
 
 
 def _cmd_run(args) -> None:
-    """The main job. For now: collect demonstrations for every task and summarise them."""
-    from halo_policy.data import dataset_summary
-    from halo_policy.envs import task_ids
+    """The main job: demonstrations, VQA pairs, HALO and the memoryless control trained and evaluated
+    on every task, a report (table, JSON, plot). Rerun the same command to resume."""
+    from halo_policy.pipeline import JobSpec, format_report, run_job
 
-    out = Path(args.out)
-    episodes = args.episodes or (QUICK_EPISODES if args.preset == "quick" else 50)
-    report = {}
-    for env_id in task_ids():
-        ns = argparse.Namespace(task=env_id, preset=args.preset, episodes=episodes, out=out / "data" / env_id,
-                                seed=args.seed, workers=args.workers, video=args.video, image_size=64,
-                                frame_every=8, no_progress=args.no_progress)
-        summary = _cmd_collect(ns)
-        info = dataset_summary(ns.out)
-        report[env_id] = {**summary, "steps": info.get("total_steps"), "bytes": info.get("bytes_on_disk")}
-    rows = [(k, str(v["episodes"]), f"{v['expert_success_rate']:.2f}", f"{v['reactive_success_rate']:.2f}",
-             str(v["steps"]), f"{(v['bytes'] or 0) / 1e6:.1f}") for k, v in report.items()]
+    spec = JobSpec(out=Path(args.out), preset=args.preset, tasks=args.task or [], episodes=args.episodes,
+                   train_minutes=args.train_minutes, eval_episodes=args.eval_episodes, seed=args.seed,
+                   workers=args.workers, progress=not args.no_progress)
+    report = run_job(spec)
     print()
-    _print_table(("task", "episodes", "expert success", "guessing success", "steps", "MB"), rows)
-    _write_json(out / "report.json", report)
-    print(f"\nreport written to {out / 'report.json'}")
+    print(format_report(report))
+    print(f"\nreport written to {spec.out / 'report.json'} and {spec.out / 'report.png'}")
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -172,11 +162,9 @@ def _require_dataset(directory: str) -> None:
 
 
 def _write_json(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
-    tmp.replace(path)
+    from halo_policy.data.store import write_json
+
+    write_json(path, obj)
 
 
 def _print_table(header, rows) -> None:
@@ -289,13 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--cache", default=None, help="openai: request cache directory (default: .vqa_cache beside --out)")
     q.set_defaults(fn=_cmd_vqa)
 
-    r = sub.add_parser("run", help="the main job on a preset (for now: demonstrations for every task)")
+    r = sub.add_parser("run", help="the main job: collect, VQA, train, evaluate and report on every task")
     r.add_argument("--preset", default="quick", choices=PRESETS)
     r.add_argument("--out", default="runs/quick")
-    r.add_argument("--episodes", type=int, default=None, help=f"per task (quick: {QUICK_EPISODES}, paper: 50)")
+    r.add_argument("--task", action="append", help="only this task (repeatable; default: all five)")
+    r.add_argument("--episodes", type=int, default=None, help="demonstrations per task (quick: 10, paper: 50)")
+    r.add_argument("--train-minutes", type=float, default=None, help="per policy and task (quick: 3)")
+    r.add_argument("--eval-episodes", type=int, default=None, help="per task and policy (quick: 10, paper: 50)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--workers", type=int, default=2)
-    r.add_argument("--video", action="store_true")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(fn=_cmd_run)
     return p

@@ -256,6 +256,13 @@ def _atomic_write_text(path: Path, text: str) -> None:
         fh.write(text)
 
 
+def write_json(path, obj) -> Path:
+    """Write `obj` as indented JSON, atomically (numpy scalars and paths as strings)."""
+    path = Path(path)
+    _atomic_write_text(path, json.dumps(obj, indent=2, default=str) + "\n")
+    return path
+
+
 # ----------------------------------------------------------------------------- reading
 
 

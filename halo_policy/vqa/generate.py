@@ -9,10 +9,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from halo_policy.data.store import DatasetError, DatasetStore, open_episode
+from halo_policy.data.store import DatasetError, DatasetStore, open_episode, write_json
 from halo_policy.vqa.describe import AnnotationDescriber, Describer, EpisodeDescription
 from halo_policy.vqa.io import (
-    VQAError, VQARecord, dataset_fingerprint, dataset_mismatch, read_header, write_json, write_vqa,
+    VQAError, VQARecord, dataset_fingerprint, dataset_mismatch, read_header, write_vqa,
 )
 from halo_policy.vqa.judge import judge_pair
 from halo_policy.vqa.offline import synthesize

@@ -92,12 +92,6 @@ def dataset_fingerprint(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     return fp | {"episodes": len(paths), "episode_digest": digest.hexdigest()[:16]}
 
 
-def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
-    path = Path(path)
-    with atomic_writer(path) as fh:
-        fh.write(json.dumps(obj, indent=2, default=str) + "\n")
-    return path
-
 
 def write_vqa(path: str | os.PathLike[str], header: dict[str, Any], records: list[VQARecord]) -> Path:
     path = Path(path)

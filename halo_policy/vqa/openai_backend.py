@@ -23,7 +23,8 @@ import numpy as np
 
 from halo_policy.vqa.describe import EpisodeDescription
 from halo_policy.vqa.families import NA
-from halo_policy.vqa.io import VQAError, VQARecord, write_json
+from halo_policy.data.store import write_json
+from halo_policy.vqa.io import VQAError, VQARecord
 from halo_policy.vqa.judge import KEEP_SCORE
 from halo_policy.vqa.prompts import generation_messages, generation_schema, judge_messages, judge_schema
 from halo_policy.vqa.tasks import TaskProfile

@@ -1,0 +1,151 @@
+"""The main job (`halo run`): for every task, collect demonstrations, generate VQA pairs, train HALO
+(co-trained on the pairs) and the memoryless control, evaluate both in closed loop, and report.
+
+Every stage is resumable: demonstrations already collected are kept, a question file or an
+evaluation that exists is reused, a finished training run is skipped and an interrupted one resumed.
+A rerun of the same command after a kill therefore continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# per preset: demonstrations per task, training minutes per policy, evaluation episodes
+JOB_PRESETS = {
+    "quick": {"episodes": 10, "train_minutes": 3.0, "eval_episodes": 10},
+    "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50},
+}
+POLICIES = ("halo", "no_memory")
+
+
+@dataclass
+class JobSpec:
+    out: Path
+    preset: str = "quick"
+    tasks: list[str] = field(default_factory=list)  # empty: every registered task
+    episodes: int | None = None
+    train_minutes: float | None = None
+    eval_episodes: int | None = None
+    seed: int = 0
+    workers: int = 2
+    progress: bool = True
+    train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
+    policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
+
+    def __post_init__(self):
+        if self.preset not in JOB_PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(JOB_PRESETS)}")
+        p = JOB_PRESETS[self.preset]
+        self.out = Path(self.out)
+        self.episodes = p["episodes"] if self.episodes is None else self.episodes
+        self.train_minutes = p["train_minutes"] if self.train_minutes is None else self.train_minutes
+        self.eval_episodes = p["eval_episodes"] if self.eval_episodes is None else self.eval_episodes
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
+    from halo_policy.data.collect import CollectionSpec, collect
+    from halo_policy.eval.runner import evaluate
+    from halo_policy.data.store import write_json
+    from halo_policy.train import checkpoint as ckpt
+    from halo_policy.train.loop import TrainSpec, train
+    from halo_policy.vqa import VQASpec, generate_vqa
+
+    data = spec.out / "data" / task
+    say(f"[{task}] demonstrations")
+    demos = collect(CollectionSpec(task=task, preset=spec.preset, episodes=spec.episodes, out=data, seed=spec.seed,
+                                   workers=spec.workers), progress=spec.progress)
+    questions = spec.out / "vqa" / f"{task}.jsonl.gz"
+    say(f"[{task}] VQA pairs")
+    vqa = _read_json(questions.with_name(f"{task}.summary.json")) if questions.is_file() else None
+    if vqa is None or vqa.get("episodes") != spec.episodes:
+        vqa = generate_vqa(VQASpec(data=data, out=questions, seed=spec.seed))
+    result = {"demonstrations": demos, "vqa": {k: vqa.get(k) for k in ("generated", "kept", "filtered_share")},
+              "policies": {}}
+    for policy in POLICIES:
+        run_dir = spec.out / "runs" / task / policy
+        summary = _read_json(run_dir / "train_summary.json")
+        if summary is None:
+            say(f"[{task}] train {policy}")
+            overrides = ({"max_minutes": spec.train_minutes} if spec.train_minutes else {}) | spec.train_overrides
+            summary = train(TrainSpec(data=data, out=run_dir, policy=policy, preset=spec.preset,
+                                      resume=(run_dir / ckpt.STATE).exists(), progress=spec.progress,
+                                      train_overrides=overrides, policy_overrides=spec.policy_overrides,
+                                      vqa=questions if policy == "halo" else None))
+            write_json(run_dir / "train_summary.json", summary)
+        evaluation = _read_json(run_dir / "eval.json")
+        if evaluation is None or evaluation.get("num_episodes") != spec.eval_episodes:
+            say(f"[{task}] evaluate {policy}")
+            evaluation = evaluate(run_dir, episodes=spec.eval_episodes, workers=spec.workers, progress=spec.progress)
+            write_json(run_dir / "eval.json", evaluation)
+        result["policies"][policy] = {
+            "best_val_l1": summary["best_val_l1"], "train_minutes": summary["train_seconds"] / 60,
+            "success_rate": evaluation["success_rate"], "ci95": evaluation["ci95"],
+            "decision_accuracy": evaluation["decision_accuracy"], "mean_latency_ms": evaluation["mean_latency_ms"]}
+    return result
+
+
+def run_job(spec: JobSpec, say=print) -> dict[str, Any]:
+    """Run (or resume) the whole job; writes OUT/report.json and OUT/report.png, returns the report."""
+    from halo_policy.envs import task_ids
+    from halo_policy.data.store import write_json
+
+    tasks = spec.tasks or task_ids()
+    unknown = sorted(set(tasks) - set(task_ids()))
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; known: {', '.join(task_ids())}")
+    report = {"preset": spec.preset, "episodes": spec.episodes, "eval_episodes": spec.eval_episodes,
+              "tasks": {t: run_task(spec, t, say) for t in tasks}}
+    write_json(spec.out / "report.json", report)
+    plot_report(report, spec.out / "report.png")
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    head = ("task", "expert", "VQA kept", *(f"{p} success" for p in POLICIES), *(f"{p} decision" for p in POLICIES))
+    rows = []
+    for task, r in report["tasks"].items():
+        pol = r["policies"]
+        fmt = lambda x: "n/a" if x is None else f"{x:.2f}"  # noqa: E731
+        rows.append((task, fmt(r["demonstrations"]["expert_success_rate"]), str(r["vqa"]["kept"]),
+                     *(fmt(pol[p]["success_rate"]) for p in POLICIES),
+                     *(fmt(pol[p]["decision_accuracy"]) for p in POLICIES)))
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
+    lines = ["  ".join(f"{c:<{w}}" for c, w in zip(r, widths)) for r in (head, *rows)]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def plot_report(report: dict[str, Any], path: Path) -> Path:
+    """Success rate per task and policy with the 95% Wilson interval, as a bar chart."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(report["tasks"])
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(1.8 * len(tasks) + 2, 3.6))
+    width = 0.8 / len(POLICIES)
+    for i, p in enumerate(POLICIES):
+        rates = [report["tasks"][t]["policies"][p]["success_rate"] for t in tasks]
+        lo = [r - report["tasks"][t]["policies"][p]["ci95"][0] for t, r in zip(tasks, rates)]
+        hi = [report["tasks"][t]["policies"][p]["ci95"][1] - r for t, r in zip(tasks, rates)]
+        ax.bar(x + (i - (len(POLICIES) - 1) / 2) * width, rates, width, yerr=[lo, hi], capsize=3, label=p)
+    ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(f"closed loop, {report['eval_episodes']} episodes per task, {report['episodes']} demonstrations")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
