@@ -300,3 +300,19 @@ def test_openai_backend_against_a_real_server(llm_server, datasets, tmp_path, mo
     with pytest.raises(VQAError, match="refused the API key"):
         generate_vqa(_llm_spec(datasets, tmp_path / "denied.jsonl", llm_server, max_tokens=9))
     assert not (tmp_path / "denied.jsonl").exists()
+
+
+def test_questions_answerable_from_the_question_alone_are_dropped():
+    from halo_policy.vqa.judge import judge_question_priors
+
+    def rec(ep, q, a):
+        return VQARecord(episode=ep, query_frame=3, query_step=24, camera=None, family="relation", question=q,
+                         answer=a, answer_type="object", value=a, score=5, kept=True)
+
+    same = [rec(e, "which cover was nearest the block in frame 0?", "cover 1") for e in range(6)]
+    varied = [rec(e, "which cover hid the block?", f"cover {e % 2}") for e in range(6)]
+    few = [rec(e, "how many covers were raised?", "2") for e in range(3)]  # too few episodes to tell
+    records = same + varied + few
+    assert judge_question_priors(records) == 6
+    assert not any(r.kept for r in same) and all(r.score == 2 for r in same)
+    assert all(r.kept for r in varied + few)

@@ -14,7 +14,7 @@ from halo_policy.vqa.describe import AnnotationDescriber, Describer, EpisodeDesc
 from halo_policy.vqa.io import (
     VQAError, VQARecord, dataset_fingerprint, dataset_mismatch, read_header, write_vqa,
 )
-from halo_policy.vqa.judge import judge_pair
+from halo_policy.vqa.judge import judge_pair, judge_question_priors
 from halo_policy.vqa.offline import synthesize
 from halo_policy.vqa.openai_backend import LLMConfig, OpenAIBackend
 from halo_policy.vqa.tasks import TaskProfile, profile_for
@@ -123,6 +123,7 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
         backend = OpenAIBackend(spec.llm, spec.cache_dir)
         records = backend.run(descs, profile, spec.questions_per_episode, spec.seed)
         backend_info = backend.summary()
+    judge_question_priors(records)
     header = {
         "dataset": {"path": str(spec.data.resolve()), "fingerprint": fingerprint},
         "task": task, "backend": spec.backend, "seed": spec.seed,

@@ -9,10 +9,14 @@ score  when
 5      correct, task-relevant, and what it asks about is out of view at the query frame (or past)
 4      correct, task-relevant, asks about something in view now but changed since (partly memory)
 2      "N/A", about a distractor, or answerable from the query frame's annotations alone
+2      answerable from the question alone: across the dataset, one answer covers at least
+       :data:`BLIND_SHARE` of the episodes the same question is asked in (`judge_question_priors`)
 1      the answer disagrees with the ground truth recomputed from the annotations
 =====  ==========================================================================================
 
-Pairs scoring >= :data:`KEEP_SCORE` are kept.
+Pairs scoring >= :data:`KEEP_SCORE` are kept. The question-prior rule is a dataset-level pass: a
+question whose answer never varies teaches a text head nothing about the history, and in co-training
+it would let the head answer without retrieving anything.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from halo_policy.vqa.families import NA, Question, format_events, memory_depende
 from halo_policy.vqa.tasks import TaskProfile
 
 KEEP_SCORE = 3
+BLIND_SHARE = 0.8  # one answer in this share of a question's episodes: the question gives it away
+BLIND_MIN_EPISODES = 5  # fewer episodes than this: too few to tell
 
 
 @dataclass(frozen=True)
@@ -61,3 +67,24 @@ def judge_pair(desc: EpisodeDescription, profile: TaskProfile, q: Question, quer
     if dependence == 1:
         return Judgement(4, "correct; partly memory-dependent (in view now, changed since)")
     return Judgement(5, "correct, task-relevant, memory-dependent")
+
+
+def judge_question_priors(records) -> int:
+    """Score 2 every kept pair whose exact question has one dominant answer across the episodes it is
+    asked in (see the table above). Changes `records` in place; returns how many were dropped."""
+    from collections import Counter, defaultdict
+
+    answers: dict[str, Counter] = defaultdict(Counter)
+    episodes: dict[str, set] = defaultdict(set)
+    for r in records:
+        if r.kept:
+            answers[r.question][r.answer] += 1
+            episodes[r.question].add(r.episode)
+    blind = {q for q, c in answers.items() if len(episodes[q]) >= BLIND_MIN_EPISODES
+             and c.most_common(1)[0][1] >= BLIND_SHARE * sum(c.values())}
+    dropped = 0
+    for r in records:
+        if r.kept and r.question in blind:
+            r.score, r.kept, r.reason = 2, False, "answerable from the question alone (one answer dominates)"
+            dropped += 1
+    return dropped
