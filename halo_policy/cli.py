@@ -80,7 +80,8 @@ def _cmd_train(args) -> None:
     _require_dataset(args.data)
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                    ("batch_size", args.batch_size), ("seed", args.seed),
-                                   ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule))
+                                   ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule),
+                                   ("early_stop_epochs", args.early_stop_epochs))
                  if v is not None}
     policy_overrides = _parse_options(args.policy_option)
     if args.k is not None:
@@ -104,7 +105,7 @@ def _cmd_eval(args) -> None:
 
     result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
                       video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, weights=args.weights)
     print(format_eval(result))
     _write_json(args.out, result)
     print(f"written to {args.out}")
@@ -223,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int)
     t.add_argument("--max-minutes", type=float)
     t.add_argument("--batch-size", type=int)
+    t.add_argument("--early-stop-epochs", type=int, help="stop after this many epochs without a better validation")
     t.add_argument("--seed", type=int)
     t.add_argument("--k", type=int, help="top-k of the retrieval layers (halo)")
     t.add_argument("--policy-option", action="append", metavar="KEY=VALUE",
@@ -250,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--workers", type=int, default=1)
     ev.add_argument("--out", required=True, help="results JSON")
+    ev.add_argument("--weights", default="best", choices=("best", "last"),
+                    help="best validation (default) or the last epoch's weights")
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)

@@ -46,6 +46,7 @@ class EvalSpec:
     backbone_weights: str | None
     max_steps: int | None = None
     video_dir: str | None = None
+    weights: str = "best"  # the run's best-validation weights, or "last"
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -205,7 +206,7 @@ class _Context:
         from halo_policy.train.checkpoint import load_policy
 
         if policy is None:
-            policy, _ = load_policy(spec.run_dir)
+            policy, _ = load_policy(spec.run_dir, weights_file(spec.weights))
         if backbone is None:
             backbone = load_backbone(spec.backbone, spec.backbone_weights)
         self.spec = spec
@@ -243,8 +244,18 @@ def _worker_episode(seed: int) -> dict[str, Any]:
 
 
 # --- driver --------------------------------------------------------------------------------------
+def weights_file(which: str) -> str:
+    from halo_policy.train import checkpoint as ckpt
+
+    files = {"best": ckpt.BEST, "last": ckpt.LAST}
+    if which not in files:
+        raise ValueError(f"weights must be 'best' or 'last', got {which!r}")
+    return files[which]
+
+
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
-             video_dir=None, progress: bool = True, max_steps: int | None = None) -> dict[str, Any]:
+             video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "best"
+             ) -> dict[str, Any]:
     """Evaluate the run's best weights in closed loop on `episodes` seeds `seed + i`.
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
@@ -266,7 +277,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     if base < 0:
         raise ValueError(f"seed must be >= 0, got {base}")
 
-    policy, config = load_policy(run_dir)
+    policy, config = load_policy(run_dir, weights_file(weights))
     data = _data_config(config, run_dir)
     run_task = data["task"]
     if task is not None and task != run_task:
@@ -280,18 +291,18 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         if clash:
             raise ValueError(f"evaluation seed {clash[0]} (of {len(clash)}) lies inside the training seeds "
                              f"[{lo}, {hi}); choose a seed >= {hi} or one with seed + episodes <= {lo}")
-    name, weights = _backbone_fields(data)
+    name, backbone_weights = _backbone_fields(data)
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
-                    backbone=name, backbone_weights=weights, max_steps=max_steps,
-                    video_dir=None if video_dir is None else str(video_dir))
+                    backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
+                    video_dir=None if video_dir is None else str(video_dir), weights=weights)
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
     # loaded here for both paths: a backbone that is missing or does not fit the policy fails
     # with its own message rather than as a broken worker pool
-    backbone = load_backbone(name, weights)
+    backbone = load_backbone(name, backbone_weights)
     ClosedLoopAgent(policy, backbone).check(spec.image_size)
     backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
     results: dict[int, dict] = {}
@@ -337,6 +348,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         "preset": data["preset"],
         "policy": policy_cfg.get("policy"),
         "attention": policy_cfg.get("attention"),
+        "weights": weights,
         "backbone": backbone_id,
         "image_size": spec.image_size,
         "stride": stride,
