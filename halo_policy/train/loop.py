@@ -64,9 +64,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
 
 
-# quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table
+# quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table.
+# quick uses small batches: on RetrieveObject, batch 16 (900 updates in the budget) never learned the
+# memory decision (0.56, the side prior), batch 4 (2,000 updates, same compute) took it right 0.96
 TRAIN_PRESETS = {
-    "quick": TrainConfig(batch_size=16, epochs=300, warmup_epochs=10, early_stop_epochs=60,
+    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=100,
                          queries_per_episode=24, max_minutes=20.0),
     "paper": TrainConfig(),
 }
