@@ -67,7 +67,7 @@ def _cmd_encode(args) -> None:
 def _cmd_eval_vqa(args) -> None:
     from halo_policy.eval.vqa import evaluate_vqa, format_vqa_eval
 
-    result = evaluate_vqa(args.run, args.data, args.vqa, progress=not args.no_progress)
+    result = evaluate_vqa(args.run, args.data, args.vqa, progress=not args.no_progress, weights=args.weights)
     print(format_vqa_eval(result))
     out = Path(args.out) if args.out else Path(args.run) / "eval_vqa.json"
     _write_json(out, result)
@@ -243,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev_q.add_argument("--data", default=None, help="defaults to the run's dataset (its validation episodes)")
     ev_q.add_argument("--vqa", default=None, help="defaults to the run's question file")
     ev_q.add_argument("--out", default=None, help="results JSON (default: RUN/eval_vqa.json)")
+    ev_q.add_argument("--weights", default="last", choices=("best", "last"))
     ev_q.add_argument("--no-progress", action="store_true")
     ev_q.set_defaults(fn=_cmd_eval_vqa)
 
@@ -252,8 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--workers", type=int, default=1)
     ev.add_argument("--out", required=True, help="results JSON")
-    ev.add_argument("--weights", default="best", choices=("best", "last"),
-                    help="best validation (default) or the last epoch's weights")
+    ev.add_argument("--weights", default="last", choices=("best", "last"),
+                    help="the last epoch's weights (default) or the best validation l1's")
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)

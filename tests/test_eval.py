@@ -14,7 +14,7 @@ from halo_policy.eval.metrics import format_summary, summarize, wilson_interval
 from halo_policy.eval.runner import ClosedLoopAgent, EvalSpec, evaluate, make_eval_env, run_episode
 from halo_policy.models import batch_keys as K
 from halo_policy.models.policy import HaloPolicy, PolicyConfig
-from halo_policy.train.checkpoint import BEST, write_config, save_weights
+from halo_policy.train.checkpoint import BEST, LAST, write_config, save_weights
 
 TASK = "RetrieveObject-v0"
 MAX_STEPS = 20  # 3 queries: steps 0, 8, 16
@@ -109,6 +109,7 @@ def make_run(path, feature_dim, n_tokens, backbone="efficientnet_lite0", train_s
                                  "backbone": {"name": backbone, "weights": None},
                                  "train_seeds": list(train_seeds)}})
     save_weights(path / BEST, policy)
+    save_weights(path / LAST, policy)
     return path
 
 
@@ -235,3 +236,12 @@ def test_backbone_that_does_not_fit_the_policy_is_refused(stand_in_run, monkeypa
     monkeypatch.setattr(runner, "load_backbone", lambda name, weights: StandInBackbone(8))  # policy wants 16
     with pytest.raises(ValueError, match=r"backbone gives tokens of shape \(4, 8\).*\(4, 16\)"):
         evaluate(stand_in_run, episodes=1, progress=False, max_steps=MAX_STEPS)
+
+
+def test_weights_choice_names_the_files(stand_in_run):
+    assert runner.weights_file("last") == LAST and runner.weights_file("best") == BEST
+    with pytest.raises(ValueError, match="'best' or 'last'"):
+        runner.evaluate(stand_in_run, episodes=1, weights="final", progress=False)
+    (stand_in_run / LAST).unlink()  # a run killed before its first epoch ended has no last weights
+    with pytest.raises(Exception, match="last.safetensors"):
+        runner.evaluate(stand_in_run, episodes=1, progress=False)

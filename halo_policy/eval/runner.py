@@ -46,7 +46,7 @@ class EvalSpec:
     backbone_weights: str | None
     max_steps: int | None = None
     video_dir: str | None = None
-    weights: str = "best"  # the run's best-validation weights, or "last"
+    weights: str = "last"  # the run's last weights, or "best" (best validation l1)
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -254,9 +254,11 @@ def weights_file(which: str) -> str:
 
 
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
-             video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "best"
+             video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last"
              ) -> dict[str, Any]:
-    """Evaluate the run's best weights in closed loop on `episodes` seeds `seed + i`.
+    """Evaluate the run's weights (`weights`: "last", the default, or "best" validation l1; in our
+    runs the validation l1 stopped improving long before the closed loop did) in closed loop on
+    `episodes` seeds `seed + i`.
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
     [first, last + 1) like config["data"]["train_seeds"], ...), the `summarize` fields

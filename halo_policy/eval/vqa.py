@@ -28,7 +28,8 @@ def _majority(records, key) -> dict:
     return {k: c.most_common(1)[0][0] for k, c in counts.items()}
 
 
-def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True) -> dict[str, Any]:
+def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, weights: str = "last"
+                 ) -> dict[str, Any]:
     """Score the run's answers. `data_dir` defaults to the run's dataset (then its validation
     episodes are the held-out ones; any other dataset is held out entirely); `vqa_file` defaults to
     the run's question file."""
@@ -41,7 +42,9 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True) -
     from halo_policy.vqa.families import FAMILIES, answer_matches
     from halo_policy.vqa.io import load_vqa
 
-    policy, config = load_policy(run_dir)
+    from halo_policy.eval.runner import weights_file
+
+    policy, config = load_policy(run_dir, weights_file(weights))
     if policy.text_head is None:
         raise ValueError(f"{run_dir} was trained without VQA (no text head): train it with --vqa FILE")
     d = config["data"]
@@ -100,7 +103,8 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True) -
                              "majority_question": float(np.mean([x["majority_question"] for x in fr]))}
     overall = {k: float(np.mean([x[k if k != "accuracy" else "correct"] for x in rows]))
                for k in ("accuracy", "majority_family", "majority_question")}
-    return {"run_dir": str(run_dir), "data": str(data_dir), "vqa": str(vqa_file), "episodes": sorted(held_out),
+    return {"run_dir": str(run_dir), "weights": weights, "data": str(data_dir), "vqa": str(vqa_file),
+            "episodes": sorted(held_out),
             "pairs": len(rows), "overall": overall, "families": families, "answers": rows}
 
 

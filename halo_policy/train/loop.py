@@ -65,10 +65,11 @@ class TrainConfig:
 
 
 # quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table.
-# quick uses small batches: on RetrieveObject, batch 16 (900 updates in the budget) never learned the
-# memory decision (0.56, the side prior), batch 4 (2,000 updates, same compute) took it right 0.96
+# quick uses small batches and trains to the end: on RetrieveObject, batch 16 (900 updates in the
+# budget) never learned the memory decision; at batch 4 the closed loop kept improving long after the
+# validation l1 stopped (best-validation weights of epoch 94: 0.00 success; last, epoch 337: 0.30)
 TRAIN_PRESETS = {
-    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=100,
+    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=300,
                          queries_per_episode=24, max_minutes=20.0),
     "paper": TrainConfig(),
 }
