@@ -132,7 +132,7 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
 
     tasks = list(report["tasks"])
     x = np.arange(len(tasks))
-    fig, ax = plt.subplots(figsize=(1.8 * len(tasks) + 2, 3.6))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks) + 2), 3.8))
     width = 0.8 / len(POLICIES)
     for i, p in enumerate(POLICIES):
         rates = [report["tasks"][t]["policies"][p]["success_rate"] for t in tasks]
@@ -142,7 +142,8 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
     ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (95% CI)")
-    ax.set_title(f"closed loop, {report['eval_episodes']} episodes per task, {report['episodes']} demonstrations")
+    ax.set_title(f"closed-loop success, {report['eval_episodes']} episodes per task\n"
+                 f"({report['episodes']} demonstrations per task, preset {report['preset']})", fontsize=10)
     ax.legend()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
