@@ -58,12 +58,13 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
     episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens)
     held_out = set(d["val_episodes"]) if own_data else {e.index for e in episodes}
-    if own_data:
-        train_records = load_vqa(vqa_file, data_dir).records
-        majority_records = [r for r in train_records if r.episode in set(d["train_episodes"])]
+    asked = load_vqa(vqa_file, data_dir).records
+    records = [r for r in asked if r.episode in held_out]
+    if own_data:  # the blind baselines know the training pairs only
+        train_episodes = set(d["train_episodes"])
+        majority_records = [r for r in asked if r.episode in train_episodes]
     else:
         majority_records = load_vqa(config["vqa"], d["dir"]).records
-    records = [r for r in load_vqa(vqa_file, data_dir).records if r.episode in held_out]
     if not records:
         raise ValueError(f"{vqa_file}: no kept pair for the held-out episodes {sorted(held_out)} of {data_dir}")
     by_family = _majority(majority_records, lambda r: r.family)

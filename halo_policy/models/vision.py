@@ -28,6 +28,7 @@ import importlib
 import importlib.util
 import re
 from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -369,6 +370,19 @@ def _require_local_weights(family: str, model_name: str, tap: str | None, weight
     return _weights_file(weights)
 
 
+def _local_model(family: str, module: str, model_name: str, tap: str | None, weights: str | None,
+                 create: Callable[[Any], nn.Module], unknown_model_error: type[Exception]) -> tuple[nn.Module, Path]:
+    """Build `family`'s model `model_name` without pretrained weights, then load the local weights file."""
+    path = _require_local_weights(family, model_name, tap, weights)
+    lib = _import_optional(module, family, f"backbone {family}:{model_name}")
+    try:
+        model = create(lib)
+    except unknown_model_error as exc:
+        raise ValueError(f"{family} has no model {model_name!r}: {exc}") from exc
+    _load_into(model, path)
+    return model, path
+
+
 class _TimmFeatures(nn.Module):
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
@@ -382,13 +396,9 @@ class _TimmFeatures(nn.Module):
 
 @register_backbone("timm")
 def _build_timm(model_name: str, tap: str | None, weights: str | None) -> FrozenBackbone:
-    path = _require_local_weights("timm", model_name, tap, weights)
-    timm = _import_optional("timm", "timm", f"backbone timm:{model_name}")
-    try:
-        model = timm.create_model(model_name, pretrained=False)
-    except RuntimeError as exc:  # timm's "Unknown model"
-        raise ValueError(f"timm has no model {model_name!r}: {exc}") from exc
-    _load_into(model, path)
+    model, path = _local_model("timm", "timm", model_name, tap, weights,
+                               lambda timm: timm.create_model(model_name, pretrained=False),
+                               RuntimeError)  # timm's "Unknown model"
     cfg = dict(getattr(model, "pretrained_cfg", None) or {})
     mean = tuple(255.0 * m for m in cfg.get("mean", (0.485, 0.456, 0.406)))
     std = tuple(255.0 * s for s in cfg.get("std", (0.229, 0.224, 0.225)))
@@ -411,13 +421,8 @@ def _torchvision_trunk(model: nn.Module, model_name: str) -> nn.Module:
 
 @register_backbone("torchvision")
 def _build_torchvision(model_name: str, tap: str | None, weights: str | None) -> FrozenBackbone:
-    path = _require_local_weights("torchvision", model_name, tap, weights)
-    tv_models = _import_optional("torchvision.models", "torchvision", f"backbone torchvision:{model_name}")
-    try:
-        model = tv_models.get_model(model_name, weights=None)
-    except ValueError as exc:
-        raise ValueError(f"torchvision has no model {model_name!r}: {exc}") from exc
-    _load_into(model, path)
+    model, path = _local_model("torchvision", "torchvision.models", model_name, tap, weights,
+                               lambda tv_models: tv_models.get_model(model_name, weights=None), ValueError)
     trunk = _torchvision_trunk(model.eval(), model_name)
     return FrozenBackbone(f"torchvision:{model_name}", trunk, f"torchvision:{model_name}+{file_hash(path)}",
                           _IMAGENET_MEAN, _IMAGENET_STD, probe_size=224)
