@@ -82,6 +82,25 @@ def test_expert_succeeds_and_guessing_does_not(task):
     # a wrong guess must be wrong on the decision, not a manipulation accident
     decided = [g["decision_correct"] for g in guess if g["decision_correct"] is not None]
     assert decided and np.mean(decided) < 0.8
+    # the failure taxonomy: a wrong guess is a memory failure, a success has none
+    for g in guess:
+        if g["decision_correct"] is False:
+            assert g["failure"]["kind"] == "memory", g
+    assert all(g["failure"] is None for g in guess if g["success"])
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_robot_that_never_moves_fails_on_manipulation_at_the_first_milestone(task):
+    env = make_env(task, "quick", render_every=10**9)
+    env.reset(seed=SEED0)
+    done, info = False, {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.0, -1.0]))
+        done = terminated or truncated
+    milestones = env.task.milestones()
+    env.close()
+    assert milestones and not any(reached for _, reached in milestones)
+    assert info["failure"] == {"kind": "manipulation", "detail": f"missed {milestones[0][0]}"}
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -66,6 +66,21 @@ def test_summarize_and_format():
     format_summary(summarize([]))
 
 
+def test_failure_shares_and_details():
+    base = {"decision_correct": None, "steps": 1, "wall_s": 0.0, "latencies_ms": []}
+    results = [base | {"seed": 0, "success": True, "failure": None},
+               base | {"seed": 1, "success": False, "failure": {"kind": "memory", "detail": "wrong location"}},
+               base | {"seed": 2, "success": False, "failure": {"kind": "manipulation", "detail": "missed grasp"}},
+               base | {"seed": 3, "success": False, "failure": {"kind": "manipulation", "detail": "missed grasp"}},
+               base | {"seed": 4, "success": False}]  # an older result without the field
+    s = summarize(results)
+    assert s["memory_failure_rate"] == 0.2 and s["manipulation_failure_rate"] == 0.4
+    assert s["failure_counts"] == {"memory": 1, "manipulation": 2, "unclassified": 1}
+    assert list(s["failure_details"].items()) == [("manipulation: missed grasp", 2), ("memory: wrong location", 1)]
+    text = format_summary(s)
+    assert "memory 0.20, manipulation 0.40" in text and "2 x manipulation: missed grasp" in text
+
+
 # --- a tiny run directory ------------------------------------------------------------------------
 class StandInBackbone(nn.Module):
     """Same `encode` contract as vision.FrozenBackbone: uint8 (N, H, W, 3) -> (N, 4, feature_dim)."""
@@ -149,6 +164,8 @@ def test_closed_loop_with_real_backbone(real_result):
         assert 1 <= ep["steps"] <= MAX_STEPS
         assert ep["queries"] == math.ceil(ep["steps"] / STRIDE) == len(ep["latencies_ms"])
         assert ep["decision_correct"] in (None, True, False)
+        assert (ep["failure"] is None) == ep["success"]
+        assert ep["failure"] is None or ep["failure"]["kind"] in ("memory", "manipulation")
     assert out["episodes"][0]["action_digest"] != out["episodes"][1]["action_digest"]  # seeds differ
     assert "success rate" in format_summary(out)
 
@@ -198,6 +215,30 @@ def test_queries_every_stride_and_actions_since():
         if q:
             np.testing.assert_array_equal(since, actions[(q - 1) * STRIDE:q * STRIDE])
     assert res["frames"]["agentview"].shape == (res["queries"], 64, 64, 3)
+
+
+def test_chunk_ensembling_blends_the_overlapping_predictions():
+    """horizon 16 = two strides: each step's actions mix this query's chunk and the previous one's
+    second half, weights 1 and exp(-decay); the gripper stays a vote, open or closed."""
+    import dataclasses
+
+    policy = _tiny_policy(16, 4)
+    policy.config = dataclasses.replace(policy.config, binary_actions=(3,))
+    decay = 0.5
+    agent = ClosedLoopAgent(policy, StandInBackbone(16), ensemble=decay)
+    first = np.zeros((16, 4))
+    first[:, 3] = 1.0
+    second = np.ones((16, 4))
+    second[:, 3] = -1.0
+    np.testing.assert_array_equal(agent._blend(first, first=True), first[:STRIDE])
+    out = agent._blend(second, first=False)  # blends second[:8] (weight 1) with first[8:] (weight e^-0.5)
+    w = np.exp(-decay)
+    np.testing.assert_allclose(out[:, :3], 1.0 / (1.0 + w))
+    np.testing.assert_array_equal(out[:, 3], -1.0)  # the newer chunk outweighs: open
+    plain = ClosedLoopAgent(policy, StandInBackbone(16))
+    np.testing.assert_array_equal(plain._blend(second, first=False), second[:STRIDE])
+    with pytest.raises(ValueError, match="ensemble"):
+        ClosedLoopAgent(policy, StandInBackbone(16), ensemble=-1.0)
 
 
 def test_stand_in_evaluate_deterministic_with_video(stand_in_run, tmp_path):

@@ -90,6 +90,29 @@ class Task(ABC):
         """Whether the memory decision was right, or None while it has not been taken."""
         return None
 
+    # --- failure taxonomy (docs/failures.md) ---------------------------------------------------
+    memory_failure = "wrong remembered value"  # what a wrong decision means in this task
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        """The task's ordered steps of manipulation and whether each was reached (privileged state).
+        A failed episode with a right (or no) decision is a manipulation failure named after the
+        first milestone it missed."""
+        return []
+
+    def memory_failure_pending(self) -> bool:
+        """Whether an episode that ran out of time without a decision has already acted on a wrong
+        remembered value by not acting (kept heating, stored too many). False by default."""
+        return False
+
+    def failure(self) -> dict[str, str] | None:
+        """None for a success; else {"kind": "memory" | "manipulation", "detail": ...}."""
+        if self.success():
+            return None
+        if self.decision_correct() is False or (self.decision_correct() is None and self.memory_failure_pending()):
+            return {"kind": "memory", "detail": self.memory_failure}
+        missed = next((name for name, reached in self.milestones() if not reached), None)
+        return {"kind": "manipulation", "detail": f"missed {missed}" if missed else "timeout after the last milestone"}
+
     # --- helpers for subclasses ----------------------------------------------------------------
     def event(self, name: str) -> None:
         self.events.append(Event(name, self.env.step_count))
@@ -251,7 +274,10 @@ class HaloEnv(gym.Env):
         success = self.task.success()
         terminated = bool(success or self.task.failed)
         truncated = bool(not terminated and self.step_count >= self.max_steps)
-        return self._observation(), float(success), terminated, truncated, self._info()
+        info = self._info()
+        if terminated or truncated:  # classified at the end only: mid-episode it would be a forecast
+            info["failure"] = self.task.failure()
+        return self._observation(), float(success), terminated, truncated, info
 
     def _apply_setpoint(self) -> None:
         self.data.ctrl[self.hand_act] = self.setpoint - self.hand_home

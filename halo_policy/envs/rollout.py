@@ -90,4 +90,4 @@ def run_expert(env, seed: int, reactive: bool = False) -> dict:
         steps += 1
         done = terminated or truncated or expert.done
     return {"success": bool(env.task.success()), "decision_correct": env.task.decision_correct(),
-            "steps": steps}
+            "failure": env.task.failure(), "steps": steps}

@@ -43,6 +43,30 @@ def outcome_char(result: dict[str, Any]) -> str:
     return "." if dc is None else ("f" if dc else "x")
 
 
+def failure_breakdown(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Shares of all episodes that failed on memory and on manipulation (the taxonomy of
+    docs/failures.md, from each result's "failure"), and counts per detail, most frequent first.
+    Results without a "failure" field (older runs) count as "unclassified"."""
+    n = len(results)
+    kinds = {"memory": 0, "manipulation": 0, "unclassified": 0}
+    details: dict[str, int] = {}
+    for r in results:
+        if r["success"]:
+            continue
+        f = r.get("failure")
+        kind = f["kind"] if f else "unclassified"
+        kinds[kind] += 1
+        if f:
+            key = f"{kind}: {f['detail']}"
+            details[key] = details.get(key, 0) + 1
+    return {
+        "memory_failure_rate": kinds["memory"] / n if n else None,
+        "manipulation_failure_rate": kinds["manipulation"] / n if n else None,
+        "failure_counts": kinds,
+        "failure_details": dict(sorted(details.items(), key=lambda kv: (-kv[1], kv[0]))),
+    }
+
+
 def summarize(results: Sequence[dict[str, Any]], wall_s: float | None = None) -> dict[str, Any]:
     """Aggregate per-episode results. `wall_s` is the whole evaluation's wall time (default: the
     sum of the episodes' wall times, i.e. what one worker would have taken)."""
@@ -67,6 +91,7 @@ def summarize(results: Sequence[dict[str, Any]], wall_s: float | None = None) ->
         "wall_s": float(wall_s) if wall_s is not None else episode_wall,
         "episode_wall_s": episode_wall,
         "outcomes": "".join(outcome_char(r) for r in results),
+        **failure_breakdown(results),
     }
 
 
@@ -86,11 +111,15 @@ def format_summary(summary: dict[str, Any], width: int = 50) -> str:
         ("decision accuracy", f"{_fmt(summary['decision_accuracy'])}  ({summary['decisions']} episodes decided)"),
         ("latency / query", f"mean {_fmt(summary['mean_latency_ms'], '.1f')} ms, "
                             f"p95 {_fmt(summary['p95_latency_ms'], '.1f')} ms  ({summary['queries']} queries)"),
+        ("failures", f"memory {_fmt(summary.get('memory_failure_rate'), '.2f')}, "
+                     f"manipulation {_fmt(summary.get('manipulation_failure_rate'), '.2f')}  (shares of all episodes)"),
         ("mean episode steps", _fmt(summary["mean_episode_steps"], ".1f")),
         ("wall time", f"{summary['wall_s']:.1f} s"),
     ]
     key_w = max(len(k) for k, _ in rows)
     lines += [f"{k:<{key_w}}  {v}" for k, v in rows]
+    for detail, count in summary.get("failure_details", {}).items():
+        lines.append(f"  {count:>4} x {detail}")
     outcomes = summary.get("outcomes", "")
     if outcomes:
         episodes = summary.get("episodes")

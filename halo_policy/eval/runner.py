@@ -47,6 +47,7 @@ class EvalSpec:
     max_steps: int | None = None
     video_dir: str | None = None
     weights: str = "last"  # the run's last weights, or "best" (best validation l1)
+    ensemble: float | None = None  # chunk ensembling decay (ClosedLoopAgent); None executes the newest chunk
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -82,11 +83,19 @@ def _backbone_fields(data: dict) -> tuple[str, str | None]:
 
 
 class ClosedLoopAgent:
-    """A policy and its frozen backbone, driven one query at a time."""
+    """A policy and its frozen backbone, driven one query at a time.
 
-    def __init__(self, policy, backbone):
+    `ensemble`: temporal ensembling of the overlapping chunks (ACT's, at the query stride): the
+    actions for the next stride are a weighted mean of what every earlier chunk still covering them
+    predicted, weight exp(-ensemble * age in queries); None executes the newest chunk alone."""
+
+    def __init__(self, policy, backbone, ensemble: float | None = None):
+        if ensemble is not None and ensemble < 0:
+            raise ValueError(f"ensemble decay must be >= 0, got {ensemble}")
         self.policy = policy
         self.backbone = backbone
+        self.ensemble = ensemble
+        self._chunks: list[tuple[int, np.ndarray]] = []  # (age in queries, chunk) still covering steps
         c = policy.config
         self.stride = c.stride
         if c.horizon < c.stride:
@@ -134,15 +143,30 @@ class ClosedLoopAgent:
             K.ACTIONS_SINCE: None if actions_since is None else
             torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
         }
-        chunk = self.policy.predict_action_chunk(batch)[0, : self.stride]
-        actions = np.clip(chunk.detach().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        chunk = self.policy.predict_action_chunk(batch)[0].detach().cpu().numpy().astype(np.float64)
+        actions = np.clip(self._blend(chunk, first=actions_since is None), -1.0, 1.0).astype(np.float32)
         t2 = time.perf_counter()
         return actions, 1e3 * (t1 - t0), 1e3 * (t2 - t1)
 
 
+    def _blend(self, chunk: np.ndarray, first: bool) -> np.ndarray:
+        s = self.stride
+        if self.ensemble is None:
+            return chunk[:s]
+        if first:
+            self._chunks = []
+        self._chunks = [(age + 1, c) for age, c in self._chunks if (age + 2) * s <= len(c)] + [(0, chunk)]
+        weights = np.array([np.exp(-self.ensemble * age) for age, _ in self._chunks])
+        parts = np.stack([c[age * s:(age + 1) * s] for age, c in self._chunks])
+        out = np.tensordot(weights / weights.sum(), parts, axes=1)
+        dims = list(self.policy.config.binary_actions)  # a weighted vote, still open or closed
+        out[:, dims] = np.where(out[:, dims] >= 0, 1.0, -1.0)
+        return out
+
+
 def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = False,
                 keep_actions: bool = False) -> dict[str, Any]:
-    """One closed-loop episode. The result has seed, success, decision_correct, failed, steps,
+    """One closed-loop episode. The result has seed, success, decision_correct, failed, failure, steps,
     queries, wall_s, latencies_ms (encode + infer per query), encode_ms, infer_ms, action_digest
     (sha256 of the executed actions); plus `actions` (T, A) with keep_actions and `frames`
     {camera: (F, H, W, 3)} at the queries with record_frames."""
@@ -176,6 +200,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         "success": bool(info["success"]),
         "decision_correct": info["decision_correct"] if info["decision_correct"] is None else bool(info["decision_correct"]),
         "failed": bool(info["failed"]),
+        "failure": info["failure"],  # None for a success; else kind and detail (docs/failures.md)
         "steps": step,
         "queries": len(encode_ms),
         "wall_s": time.perf_counter() - t_start,
@@ -210,7 +235,7 @@ class _Context:
         if backbone is None:
             backbone = load_backbone(spec.backbone, spec.backbone_weights)
         self.spec = spec
-        self.agent = ClosedLoopAgent(policy, backbone)
+        self.agent = ClosedLoopAgent(policy, backbone, spec.ensemble)
         self.agent.check(spec.image_size)
         self.env = make_eval_env(spec, self.agent.stride)
         self.env.reset(seed=0)  # creates the rendering context now, not inside the first episode's wall time
@@ -254,11 +279,11 @@ def weights_file(which: str) -> str:
 
 
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
-             video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last"
-             ) -> dict[str, Any]:
+             video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last",
+             ensemble: float | None = None) -> dict[str, Any]:
     """Evaluate the run's weights (`weights`: "last", the default, or "best" validation l1; in our
     runs the validation l1 stopped improving long before the closed loop did) in closed loop on
-    `episodes` seeds `seed + i`.
+    `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks (`ClosedLoopAgent`).
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
     [first, last + 1) like config["data"]["train_seeds"], ...), the `summarize` fields
@@ -297,7 +322,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
                     backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
-                    video_dir=None if video_dir is None else str(video_dir), weights=weights)
+                    video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble)
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
 
@@ -305,7 +330,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     # loaded here for both paths: a backbone that is missing or does not fit the policy fails
     # with its own message rather than as a broken worker pool
     backbone = load_backbone(name, backbone_weights)
-    ClosedLoopAgent(policy, backbone).check(spec.image_size)
+    ClosedLoopAgent(policy, backbone, ensemble).check(spec.image_size)
     backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
     results: dict[int, dict] = {}
     workers = min(workers, episodes)
@@ -351,6 +376,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         "policy": policy_cfg.get("policy"),
         "attention": policy_cfg.get("attention"),
         "weights": weights,
+        "ensemble": ensemble,
         "backbone": backbone_id,
         "image_size": spec.image_size,
         "stride": stride,

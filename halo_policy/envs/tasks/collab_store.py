@@ -174,6 +174,17 @@ class CollabStore(Task):
     def decision_correct(self) -> bool | None:
         return None if "green" not in self.stored else self.purple_in_bin() == self.config.total
 
+    memory_failure = "wrong count: stored the green block with another number of purple ones in"
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        robot = sum(b in self.stored for b in self.pile)
+        need = self.config.total - self.hidden["partner_blocks"]
+        return [(f"purple block {i + 1} stored", robot > i) for i in range(need)] + [
+            ("green block stored", "green" in self.stored)]
+
+    def memory_failure_pending(self) -> bool:
+        return self.purple_in_bin() > self.config.total  # kept storing past the total
+
     def cue_visible(self, pixels) -> bool:
         # how many are in: the partner's blocks seen (carried, or stored and seen from above), or
         # any purple block seen lying in the bin; the supply and the partner stay out of view

@@ -109,6 +109,16 @@ class HeatStove(Task):
         d = self.heated_steps()
         return None if d is None else abs(d - self.heat_steps) <= self.config.tolerance
 
+    memory_failure = "wrong timing: turned the stove off too early or too late"
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        return [("stove on (first press)", self.hidden["on_step"] is not None),
+                ("stove off (second press)", self.off_step is not None)]
+
+    def memory_failure_pending(self) -> bool:
+        on = self.hidden["on_step"]  # still on when the heating should long be over
+        return on is not None and self.env.step_count - on > self.heat_steps + self.config.tolerance
+
     def cue_visible(self, pixels) -> bool:
         # when it went on: seen only in the moment of the on press (the burner turning red under a
         # just-pressed button); afterwards a red burner says that it is on, not since when

@@ -92,6 +92,7 @@ class RetrieveObject(Task):
                                                      sc.CUBE_HALF))
         self.lower_end = self.config.show_steps + self.config.lower_steps
         self.lifted: int | None = None
+        self.uncovered = self.target_lifted = self.target_at_goal = False  # milestones after the lift
 
     def instruction(self) -> str:
         return "fetch the red block from where you saw it and put it on the green mat"
@@ -109,14 +110,28 @@ class RetrieveObject(Task):
             self.event("covers_lowered")
 
     def after_step(self, step: int) -> None:
-        if step <= self.lower_end or self.lifted is not None:
+        if step <= self.lower_end:
             return
-        for i in range(self.config.num_slots):
-            if self.env.body_pos(f"cover{i}")[2] > 0.03:
-                self.lifted = i
-                self.event(f"lifted_cover{i}")
-                if i != self.hidden["target_slot"]:
-                    self.failed = True
+        if self.lifted is None:
+            for i in range(self.config.num_slots):
+                if self.env.body_pos(f"cover{i}")[2] > 0.03:
+                    self.lifted = i
+                    self.event(f"lifted_cover{i}")
+                    if i != self.hidden["target_slot"]:
+                        self.failed = True
+            return
+        target = self.env.body_pos("target")
+        cover = self.env.body_pos(f"cover{self.lifted}")
+        self.uncovered |= bool(np.linalg.norm(cover[:2] - target[:2]) > 2 * COVER_HALF)
+        self.target_lifted |= bool(self.uncovered and target[2] > 0.03)
+        self.target_at_goal |= bool(self.target_lifted and in_disc(target, GOAL_XY, GOAL_RADIUS))
+
+    memory_failure = "wrong location: lifted the other cover"
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        return [("cover lift", self.lifted is not None), ("cover set aside", self.uncovered),
+                ("block grasp", self.target_lifted), ("block carried to the mat", self.target_at_goal),
+                ("block released on the mat", self.success())]
 
     def success(self) -> bool:
         pos = self.env.body_pos("target")

@@ -116,6 +116,13 @@ class ReturnToContainer(Task):
     def decision_correct(self) -> bool | None:
         return None if self.placed is None else self.placed == self.hidden["source_plate"]
 
+    memory_failure = "wrong container: placed on another plate"
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        names = ("block grasp on the plate", "block placed in the sink", "block grasp in the sink",
+                 "block placed on a plate")
+        return [(name, self.phase > i) for i, name in enumerate(names)]
+
     def cue_visible(self, pixels) -> bool:
         # which plate it came from: seen only while the block sits on that plate, in view
         on_source = self._plate_under(self.env.body_pos("block")) == self.hidden["source_plate"]

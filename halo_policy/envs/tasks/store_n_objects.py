@@ -140,6 +140,16 @@ class StoreNObjects(Task):
     def decision_correct(self) -> bool | None:
         return None if self.pressed_count is None else self.success()
 
+    memory_failure = "wrong count: pressed the button with another number stored"
+
+    def milestones(self) -> list[tuple[str, bool]]:
+        n, stored = self.hidden["num_to_store"], len(self.stored)
+        return [(f"block {i + 1} stored", stored > i) for i in range(n)] + [
+            ("button press", self.pressed_count is not None)]
+
+    def memory_failure_pending(self) -> bool:
+        return sum(self.in_bin(n) for n in self.cubes) > self.hidden["num_to_store"]  # kept storing
+
     def cue_visible(self, pixels) -> bool:
         # how many are stored: seen only while some block inside the bin is in view
         return any(pixels[n].sum() > 0 for n in self.cubes if self.in_bin(n))
