@@ -55,6 +55,51 @@ def _cmd_data_validate(args) -> None:
         sys.exit(1)
 
 
+def _parse_camera_map(items: list[str] | None) -> dict[str, str] | None:
+    """`--cameras OURS=SOURCE_KEY` pairs (repeatable, or comma-separated)."""
+    if not items:
+        return None
+    out = {}
+    for item in (x for group in items for x in group.split(",") if x):
+        ours, sep, key = item.partition("=")
+        if not sep or not ours or not key:
+            raise ValueError(f"--cameras expects OUR_NAME=SOURCE_KEY (e.g. agentview=observation.images.front), "
+                             f"got {item!r}")
+        out[ours] = key
+    return out
+
+
+def _cmd_data_import(args) -> None:
+    from halo_policy.data.importers import ImportSpec, run_import
+
+    spec = ImportSpec(source_format=args.source_format, src=Path(args.src), out=Path(args.out),
+                      cameras=_parse_camera_map(args.cameras),
+                      state_keys=[k for g in args.state_keys for k in g.split(",") if k] if args.state_keys else None,
+                      action_key=args.action_key, instruction=args.instruction, task=args.task, fps=args.fps,
+                      image_size=args.image_size, frame_every=args.frame_every, episodes=args.episodes,
+                      progress=not args.no_progress)
+    s = run_import(spec)
+    print(f"{s['format']} -> {s['out']}: {s['episodes']} episodes ({s['imported_now']} imported now, "
+          f"{s['already_there']} already there) in {s['seconds']:.1f} s")
+    print(f"task {s['task']!r}, cameras {', '.join(s['cameras'])} at {s['image_size']} px, proprio {s['proprio_dim']}, "
+          f"action {s['action_dim']}, {s['fps']:g} Hz, frames every {s['frame_every']} step(s)")
+    for note in s["notes"]:
+        print(f"note: {note}")
+    print(f"train on it: halo train --data {s['out']} --policy-option proprio_dim={s['proprio_dim']} "
+          f"--policy-option action_dim={s['action_dim']} --out RUN")
+
+
+def _cmd_data_export(args) -> None:
+    from halo_policy.data.export_lerobot import export_lerobot
+
+    _require_dataset(args.dir)
+    s = export_lerobot(args.dir, args.out, vqa=args.vqa, fps=args.fps, crf=args.crf, progress=not args.no_progress,
+                       vqa_all=args.vqa_all)
+    print(f"LeRobotDataset v3 at {s['out']}: {s['episodes']} episodes, {s['frames']} frames at {s['fps']:g} fps, "
+          f"videos {', '.join(s['cameras'])}, {s['vqa_pairs']} VQA rows, {s['bytes'] / 2**20:.1f} MiB "
+          f"in {s['seconds']:.1f} s")
+
+
 def _cmd_encode(args) -> None:
     from halo_policy.data.feature_cache import encode_dataset, format_encode_summary
 
@@ -122,7 +167,8 @@ def _cmd_vqa(args) -> None:
                     response_format=args.response_format, cache_dir=Path(args.cache) if args.cache else None)
     spec = VQASpec(data=Path(args.data), out=Path(args.out), backend=args.backend, seed=args.seed,
                    questions_per_episode=args.questions_per_episode, episodes=args.episodes,
-                   summary=Path(args.summary) if args.summary else None, llm=llm)
+                   summary=Path(args.summary) if args.summary else None, llm=llm,
+                   perception=args.perception, perception_options=_parse_options(args.perception_option))
     summary = generate_vqa(spec)
     print(format_summary(summary))
     print(f"pairs written to {spec.out}, summary to {spec.summary_path}")
@@ -197,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(fn=_cmd_collect)
 
-    d = sub.add_parser("data", help="inspect a dataset").add_subparsers(dest="data_command", required=True)
+    d = sub.add_parser("data", help="inspect, import, export data").add_subparsers(dest="data_command", required=True)
     i = d.add_parser("info", help="print the dataset's summary")
     i.add_argument("dir")
     i.add_argument("--json", help="also write the summary to this JSON file")
@@ -206,6 +252,35 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("dir")
     v.add_argument("--deep", action="store_true", help="also decompress every array")
     v.set_defaults(fn=_cmd_data_validate)
+    im = d.add_parser("import", help="convert a LeRobot v3 or robomimic dataset into this format")
+    im.add_argument("src", help="LeRobot dataset directory, or robomimic .hdf5 file")
+    im.add_argument("--from", dest="source_format", required=True, choices=("lerobot", "robomimic"))
+    im.add_argument("--out", required=True)
+    im.add_argument("--cameras", action="append", metavar="OURS=KEY",
+                    help="camera mapping, e.g. agentview=observation.images.front (repeatable; default: by name)")
+    im.add_argument("--state-keys", action="append", metavar="KEY[,KEY]",
+                    help="keys concatenated into proprio (lerobot: observation.state; robomimic: eef pos, quat, gripper)")
+    im.add_argument("--action-key", default=None, help="lerobot: action; robomimic: actions")
+    im.add_argument("--instruction", default=None, help="instruction text for every episode (default: the source's)")
+    im.add_argument("--task", default=None, help="task id recorded (default: <format>:<source name>)")
+    im.add_argument("--fps", type=float, default=None,
+                    help="robomimic: control rate (default: env_kwargs.control_freq or 20); lerobot: a divisor of "
+                         "the source fps (keeps every k-th step)")
+    im.add_argument("--image-size", type=int, default=None, help="centre-crop and resize frames to N x N")
+    im.add_argument("--frame-every", type=int, default=1, help="keep frames every N steps (a divisor of 8)")
+    im.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
+    im.add_argument("--no-progress", action="store_true")
+    im.set_defaults(fn=_cmd_data_import)
+    ex = d.add_parser("export", help="write a dataset as a LeRobotDataset v3 directory (VQA pairs alongside)")
+    ex.add_argument("dir")
+    ex.add_argument("--to", required=True, choices=("lerobot",))
+    ex.add_argument("--out", required=True, help="output directory (must not exist)")
+    ex.add_argument("--vqa", default=None, help="question file of this dataset (default: DIR/vqa.jsonl.gz if present)")
+    ex.add_argument("--vqa-all", action="store_true", help="also export the pairs the judge filtered out")
+    ex.add_argument("--fps", type=float, default=None, help="default: dataset.json fps, else 10 (our tasks)")
+    ex.add_argument("--crf", type=int, default=18, help="H.264 quality (0 lossless luma, 18 default, 23 smaller)")
+    ex.add_argument("--no-progress", action="store_true")
+    ex.set_defaults(fn=_cmd_data_export)
 
     e = sub.add_parser("encode", help="cache the frozen backbone's features of a dataset's frames")
     e.add_argument("--data", required=True)
@@ -280,6 +355,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--max-attempts", type=int, default=2, help="openai: tries per request when a reply is malformed")
     q.add_argument("--response-format", default="json_object", choices=("json_object", "json_schema", "none"))
     q.add_argument("--cache", default=None, help="openai: request cache directory (default: .vqa_cache beside --out)")
+    q.add_argument("--perception", default=None, metavar="openai|MODULE:CLASS",
+                   help="stage 1 plug-in for data without annotations (imported): a vision model or your detector")
+    q.add_argument("--perception-option", action="append", metavar="KEY=VALUE",
+                   help="constructor option of the perception plug-in (repeatable)")
     q.set_defaults(fn=_cmd_vqa)
 
     r = sub.add_parser("run", help="the main job: collect, VQA, train, evaluate and report on every task")

@@ -33,6 +33,9 @@ class VQASpec:
     episodes: int | None = None  # only the first N episodes (quick tries); None: all
     summary: Path | None = None  # default: next to ``out``, named <out stem>.summary.json
     llm: LLMConfig = field(default_factory=LLMConfig)
+    # stage (i) on data without privileged annotations (imported): "openai" or "module:Class" (vqa/perception.py)
+    perception: str | None = None
+    perception_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         self.data, self.out = Path(self.data), Path(self.out)
@@ -112,7 +115,12 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
     start = time.perf_counter()
     fingerprint = dataset_fingerprint(spec.data)
     _refuse_foreign_output(spec, fingerprint)
-    describer = describer or AnnotationDescriber()
+    if describer is None:
+        from halo_policy.vqa.perception import resolve_describer
+
+        describer = resolve_describer(spec.data, spec.perception, spec.perception_options, {
+            "model": spec.llm.model, "base_url": spec.llm.base_url, "api_key_env": spec.llm.api_key_env,
+            "cache_dir": spec.cache_dir / "perception"})
     descs = describe_dataset(spec.data, describer, spec.episodes)
     task = descs[0].task
     profile = profile_for(task)
