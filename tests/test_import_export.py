@@ -334,11 +334,13 @@ class _FakeVision(BaseHTTPRequestHandler):
         parts = body["messages"][0]["content"]
         images = [np.asarray(Image.open(io.BytesIO(base64.b64decode(p["image_url"]["url"].split(",", 1)[1]))))
                   for p in parts if p["type"] == "image_url"]
-        assert all(p["image_url"]["url"].startswith("data:image/png;base64,") for p in parts if p["type"] == "image_url")
+        urls = [p["image_url"]["url"] for p in parts if p["type"] == "image_url"]
+        assert all(u.startswith("data:image/png;base64,") for u in urls)
         if len(images) == 1:
             img = images[0]
             ys, xs = np.nonzero((img[..., 0] > 200) & (img[..., 1] > 200) & (img[..., 2] < 100))
-            objs = [{"name": "Square", "box": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]}] if len(xs) else []
+            box = [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())] if len(xs) else None
+            objs = [{"name": "Square", "box": box}] if box else []
             content = json.dumps({"objects": objs})
         else:
             content = json.dumps({"events": [{"name": "square moved", "frame": 3}]})

@@ -116,7 +116,8 @@ class RobomimicSource:
                 actions = self._dataset(demo, self.action_key, obs=False)
                 T = actions.shape[0] if actions.ndim else 0
                 if actions.ndim != 2 or T < 1:
-                    raise DataImportError(f"{where}: key {self.action_key!r} has shape {actions.shape}, expected (T, A)")
+                    raise DataImportError(f"{where}: key {self.action_key!r} has shape {actions.shape}, "
+                                          "expected (T, A)")
                 for key in self.state_keys:
                     ds = self._dataset(demo, key, obs=True)
                     if ds.ndim not in (1, 2) or ds.shape[0] != T:
