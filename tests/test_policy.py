@@ -53,7 +53,8 @@ def parallel_readouts(policy, batch):
 
 
 @pytest.mark.parametrize("attention,options", [
-    ("topk", {}), ("full", {}), ("none", {}),
+    ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
+    ("gated", {}), ("pooled", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
 ])
 def test_streaming_equals_parallel(attention, options):
@@ -168,3 +169,28 @@ def test_binary_action_dims_are_executed_as_signs():
     assert len(chunk[..., 0].unique()) > 2  # the others stay continuous
     with pytest.raises(ValueError, match="binary_actions"):
         tiny_config(binary_actions=[4])
+
+
+@pytest.mark.parametrize("name,expected", [
+    ("window", [6, 7, 8]),  # the k = 3 newest of the 9 visible entries
+    ("strided", [0, 3, 6]),  # evenly spaced, from the oldest
+])
+def test_window_and_strided_select_k_of_the_visible_entries(name, expected):
+    att = build_attention(name, d_model=8, n_heads=2, k=3)
+    visible = torch.zeros(1, 1, 2, 12, dtype=torch.bool)
+    visible[..., 0, :9] = True  # query 0 sees 9 entries
+    visible[..., 1, :2] = True  # query 1 sees 2 (fewer than k: both)
+    q, k = torch.randn(1, 2, 2, 4), torch.randn(1, 2, 12, 4)
+    sel = att.select(q, k, visible) & visible
+    assert torch.nonzero(sel[0, 0, 0]).flatten().tolist() == expected
+    assert torch.nonzero(sel[0, 0, 1]).flatten().tolist() == [0, 1]
+
+
+def test_hierarchical_attends_inside_the_best_segments_only():
+    att = build_attention("hierarchical", d_model=8, n_heads=1, k=4)  # one segment of 4
+    visible = torch.ones(1, 1, 1, 12, dtype=torch.bool)
+    q = torch.ones(1, 1, 1, 8)
+    keys = torch.zeros(1, 1, 12, 8)
+    keys[..., 4:8, :] = 1.0  # the second segment matches the query
+    sel = att.select(q, keys, visible)
+    assert torch.nonzero(sel[0, 0, 0]).flatten().tolist() == [4, 5, 6, 7]

@@ -26,6 +26,7 @@ MAX_DELTA = 0.02  # metres of setpoint motion per unit action per step
 SETPOINT_LEAD = 0.04  # the setpoint never runs further than this ahead of the hand
 PROPRIO_DIM = 8  # hand xyz, hand velocity xyz, finger gap, gripper command
 ACTION_DIM = 4  # dx, dy, dz in [-1, 1] (x 2 cm), gripper in [-1 open, +1 closed]
+ORACLE_DIM = 4  # the privileged hidden variable as features (Task.oracle_features), for the oracle policy
 
 
 @dataclass
@@ -89,6 +90,16 @@ class Task(ABC):
     def decision_correct(self) -> bool | None:
         """Whether the memory decision was right, or None while it has not been taken."""
         return None
+
+    def oracle_features(self, step: int) -> np.ndarray:
+        """What a perfect memory would know at control step `step`, as ORACLE_DIM numbers, from
+        `hidden`, `events` (those with step <= `step`) and `config` only, so that stored episodes
+        (their hidden and events) give the same features as the live env. The `oracle` policy's input."""
+        raise NotImplementedError(f"{type(self).__name__} has no oracle features")
+
+    def events_before(self, name: str, step: int) -> list[int]:
+        """Steps of the events called `name` that had happened by control step `step`."""
+        return [e.step for e in self.events if e.name == name and e.step <= step]
 
     # --- failure taxonomy (docs/failures.md) ---------------------------------------------------
     memory_failure = "wrong remembered value"  # what a wrong decision means in this task

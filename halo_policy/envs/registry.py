@@ -72,6 +72,17 @@ def resolve_config(env_id: str, preset: str = "quick", **overrides):
     return dataclasses.replace(config, **overrides)  # __post_init__ validates values
 
 
+def replay_task(env_id: str, preset: str, hidden: dict, events: list[dict]):
+    """A task object (no env) holding a stored episode's hidden variable and events: what the
+    features computed from those alone need (`Task.oracle_features`)."""
+    from halo_policy.envs.base import Event
+
+    task = get_spec(env_id).task_cls(resolve_config(env_id, preset))
+    task.hidden = dict(hidden)
+    task.events = [Event(e["name"], int(e["step"])) for e in events]
+    return task
+
+
 def make_env(env_id: str, preset: str = "quick", image_size: int = 64, render_every: int = 1,
              render_mode: str | None = "rgb_array", **overrides):
     from halo_policy.envs.base import HaloEnv

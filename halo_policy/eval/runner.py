@@ -124,9 +124,15 @@ class ClosedLoopAgent:
             raise ValueError(f"backbone gives tokens of shape {tuple(feats.shape[1:])} at {image_size} px, the policy "
                              f"was trained on (n_tokens, feature_dim) = ({c.n_tokens}, {c.feature_dim})")
         self.policy.reset()
-        self.query({cam: blank[i] for i, cam in enumerate(CAMERAS)} | {"proprio": np.zeros(c.proprio_dim, np.float32)},
-                   "warm up", None)
+        warm = {cam: blank[i] for i, cam in enumerate(CAMERAS)} | {"proprio": np.zeros(c.proprio_dim, np.float32)}
+        if self.uses_oracle:
+            warm["oracle"] = np.zeros(c.oracle_dim, np.float32)
+        self.query(warm, "warm up", None)
         self.policy.reset()
+
+    @property
+    def uses_oracle(self) -> bool:
+        return self.policy.config.oracle_dim > 0
 
     def query(self, obs: dict, instruction: str, actions_since: np.ndarray | None) -> tuple[np.ndarray, float, float]:
         """(the next `stride` actions clipped to [-1, 1], encode ms, infer ms)."""
@@ -143,6 +149,8 @@ class ClosedLoopAgent:
             K.ACTIONS_SINCE: None if actions_since is None else
             torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
         }
+        if "oracle" in obs:
+            batch[K.ORACLE] = torch.as_tensor(obs["oracle"], dtype=torch.float32, device=self.device)[None]
         chunk = self.policy.predict_action_chunk(batch)[0].detach().cpu().numpy().astype(np.float64)
         actions = np.clip(self._blend(chunk, first=actions_since is None), -1.0, 1.0).astype(np.float32)
         t2 = time.perf_counter()
@@ -183,6 +191,8 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         if record_frames:
             for cam in CAMERAS:
                 frames[cam].append(obs[cam])
+        if agent.uses_oracle:  # the privileged hidden variable, as the stored episodes give it in training
+            obs = obs | {"oracle": env.task.oracle_features(step)}
         chunk, enc, inf = agent.query(obs, instruction, since)
         encode_ms.append(enc)
         infer_ms.append(inf)

@@ -9,6 +9,19 @@ are always attended densely. Variants differ only in how they weigh the memory:
 - `topk`: cosine similarity, hard top-k in the forward pass, straight-through gradient: the
   backward pass is that of the dense softmax, so entries outside the k still learn (HALO).
 - `none`: the memory is ignored (the reactive control).
+
+Sparse alternatives to top-k at the same budget of k entries (the paper's Table III), each a
+dense softmax over the entries it selects and the step's own tokens:
+
+- `window`: the k most recent visible entries.
+- `strided`: k entries evenly spaced over the visible memory.
+- `hierarchical`: entries grouped into segments of `SEGMENT` consecutive entries; a query scores
+  each segment by the mean of its logits over the segment's visible entries, keeps the best
+  max(1, k // SEGMENT) segments and attends to their entries.
+- `gated`: every visible entry, each weighed by a learned sigmoid gate of its key (gated attention:
+  the gate can shut entries out softly instead of selecting k).
+- `pooled`: Scene Memory Transformer-like: one learned query per head pools the whole visible
+  memory into one vector, the same for every step token.
 """
 
 from __future__ import annotations
@@ -154,3 +167,98 @@ class TopKAttention(MemoryAttention):
         """Indices (B, H, Lq, k) of the entries each head picks: for the retrieval views."""
         mem_logits = self.logits(q, mem_k).masked_fill(~memory_mask.expand(q.shape[0], -1, -1)[:, None], NEG)
         return mem_logits.topk(min(self.k, mem_logits.shape[-1]), dim=-1).indices
+
+
+class _SelectedDense(MemoryAttention):
+    """Dense softmax over a subset of the visible entries chosen by `select` (and own tokens)."""
+
+    def select(self, q, mem_k, visible):  # visible (B, 1, Lq, N) -> selected (B, 1 or H, Lq, N)
+        raise NotImplementedError
+
+    def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
+        B = q.shape[0]
+        visible = memory_mask.expand(B, -1, -1)[:, None]
+        selected = self.select(q, mem_k, visible) & visible
+        selected = selected.expand(B, self.h, -1, -1)
+        mask = torch.cat([selected, own_mask.expand(B, self.h, -1, -1)], dim=-1)
+        return self._dense(q, torch.cat([mem_k, k_own], dim=2), torch.cat([mem_v, v_own], dim=2), mask)
+
+
+@register_attention("window")
+class WindowAttention(_SelectedDense):
+    """The k most recent visible entries."""
+
+    def select(self, q, mem_k, visible):
+        from_end = visible.flip(-1).cumsum(-1).flip(-1)  # 1 for the newest visible entry
+        return from_end <= self.k
+
+
+@register_attention("strided")
+class StridedAttention(_SelectedDense):
+    """min(k, n) entries evenly spaced over the n visible ones (always the oldest among them)."""
+
+    def select(self, q, mem_k, visible):
+        rank = visible.cumsum(-1) - 1  # 0-based position among the visible entries
+        n = visible.sum(-1, keepdim=True).clamp_min(1)
+        k = min(self.k, visible.shape[-1])
+        # the entry where floor(rank * k / n) steps up: exactly min(k, n) of them
+        return torch.div(rank * k, n, rounding_mode="floor") != torch.div((rank - 1) * k, n, rounding_mode="floor")
+
+
+SEGMENT = 4  # entries per segment of the hierarchical attention
+
+
+@register_attention("hierarchical")
+class HierarchicalAttention(_SelectedDense):
+    """Coarse-to-fine: choose segments by their mean logit, then attend to their entries."""
+
+    def select(self, q, mem_k, visible):
+        B, H, Lq, N = q.shape[0], self.h, q.shape[2], mem_k.shape[2]
+        logits = torch.einsum("bhqd,bhkd->bhqk", q, mem_k) / math.sqrt(self.dh)
+        segment = torch.arange(N, device=q.device) // SEGMENT
+        n_seg = int(segment[-1]) + 1
+        vis = visible.expand(B, H, Lq, N).float()
+        sums = torch.zeros(B, H, Lq, n_seg, device=q.device).index_add_(-1, segment, logits * vis)
+        counts = torch.zeros(B, H, Lq, n_seg, device=q.device).index_add_(-1, segment, vis)
+        score = (sums / counts.clamp_min(1)).masked_fill(counts == 0, NEG)
+        m = min(max(1, self.k // SEGMENT), n_seg)
+        top = score.topk(m, dim=-1).indices
+        keep = torch.zeros_like(score, dtype=torch.bool).scatter_(-1, top, True) & (counts > 0)
+        return keep.gather(-1, segment.expand(B, H, Lq, N))
+
+
+@register_attention("gated")
+class GatedAttention(MemoryAttention):
+    """Dense attention whose memory logits are shifted by log sigmoid(gate(key)) per head."""
+
+    def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
+        super().__init__(d_model, n_heads, k, dropout)
+        self.gate = nn.Linear(self.dh, 1)
+
+    def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
+        B = q.shape[0]
+        mem_logits = torch.einsum("bhqd,bhkd->bhqk", q, mem_k) / math.sqrt(self.dh)
+        mem_logits = mem_logits + F.logsigmoid(self.gate(mem_k)).transpose(-1, -2)  # (B, H, 1, N)
+        mem_logits = mem_logits.masked_fill(~memory_mask.expand(B, -1, -1)[:, None], NEG)
+        own_logits = (torch.einsum("bhqd,bhkd->bhqk", q, k_own) / math.sqrt(self.dh)).masked_fill(~own_mask, NEG)
+        weights = torch.cat([mem_logits, own_logits], dim=-1).softmax(dim=-1)
+        return weights @ torch.cat([mem_v, v_own], dim=2)
+
+
+@register_attention("pooled")
+class PooledAttention(MemoryAttention):
+    """One learned query per head pools the visible memory; every step token receives that summary
+    (beside dense attention over its own tokens)."""
+
+    def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
+        super().__init__(d_model, n_heads, k, dropout)
+        self.pool_query = nn.Parameter(torch.randn(n_heads, 1, self.dh) * 0.02)
+        self.mix = nn.Parameter(torch.zeros(n_heads, 1, 1))  # how much of the summary enters, learned
+
+    def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
+        B = q.shape[0]
+        logits = torch.einsum("hqd,bhkd->bhqk", self.pool_query, mem_k) / math.sqrt(self.dh)  # (B, H, 1, N)
+        visible = memory_mask.expand(B, -1, -1)[:, None]  # (B, 1, Lq, N)
+        weights = logits.expand(-1, -1, q.shape[2], -1).masked_fill(~visible, NEG).softmax(dim=-1)
+        summary = (weights @ mem_v) * visible.any(-1, keepdim=True)  # (B, H, Lq, dh); 0 with no memory
+        return self.attend_own(q, k_own, v_own, own_mask) + self.mix.tanh() * summary

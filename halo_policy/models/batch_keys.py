@@ -13,6 +13,8 @@ QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
 TARGET_MASK = "target_mask"  # (B, Q, H) bool, False past the episode's end or on padding
+QUERY_ORACLE = "query_oracle"  # (B, Q, O) the privileged hidden variable at each query (oracle policy)
+ORACLE = "oracle"  # closed loop: (B, O) the same at the current step
 ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since the previous query
 # VQA co-training (optional; present when the batch carries questions): V questions per episode
 VQA_FEATURES = "vqa_features"  # (B, V, C, n, f) the observation at each question's frame

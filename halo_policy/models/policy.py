@@ -60,6 +60,9 @@ class PolicyConfig:
     # VQA text head (models/text_head.py): 0 = none; else the size of the answer vocabulary
     answer_vocab: int = 0
     max_answer_tokens: int = 24  # decoder length; training sets it from the question file
+    # the `oracle` control: > 0 feeds the privileged hidden variable (Task.oracle_features, this many
+    # numbers) into every query's readout token
+    oracle_dim: int = 0
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -148,6 +151,7 @@ class HaloPolicy(nn.Module):
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
         self.readout = nn.Parameter(torch.randn(d) * 0.02)
+        self.oracle_proj = nn.Linear(c.oracle_dim, d) if c.oracle_dim else None
         attention = c.attention if c.use_memory else "none"
         self.backbone = MemoryTransformer(d, c.n_heads, c.n_local_layers, c.n_retrieval_layers, c.window,
                                           attention, c.k, c.dropout)
@@ -200,10 +204,17 @@ class HaloPolicy(nn.Module):
         flat = self._norm(actions, "action").flatten(-2)
         return self.action_mlp(flat) + self._time(steps) + self.entry_type[-1]
 
-    def step_tokens(self, obs_emb, text_emb, steps):
-        """The query step's tokens: instruction, one per camera, readout -> (..., T, d)."""
+    def step_tokens(self, obs_emb, text_emb, steps, oracle=None):
+        """The query step's tokens: instruction, one per camera, readout -> (..., T, d); the oracle
+        policy's privileged features (..., O) are added to the readout."""
         t = self._time(steps)
-        tokens = torch.cat([(text_emb + t)[..., None, :], obs_emb, (self.readout + t)[..., None, :]], dim=-2)
+        readout = self.readout + t
+        if self.oracle_proj is not None:
+            if oracle is None:
+                raise ValueError(f"policy {self.config.policy!r} needs the privileged features "
+                                 f"({K.QUERY_ORACLE!r} in training, {K.ORACLE!r} in closed loop)")
+            readout = readout + self.oracle_proj(oracle)
+        tokens = torch.cat([(text_emb + t)[..., None, :], obs_emb, readout[..., None, :]], dim=-2)
         return tokens + self.step_role
 
     def actions_from(self, readout):
@@ -231,7 +242,8 @@ class HaloPolicy(nn.Module):
         B, V = batch[K.VQA_STEPS].shape
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
         obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
-        return self.step_tokens(obs, question.view(B, V, -1), batch[K.VQA_STEPS])
+        blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
+        return self.step_tokens(obs, question.view(B, V, -1), batch[K.VQA_STEPS], blank)
 
     def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
         """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
@@ -241,7 +253,7 @@ class HaloPolicy(nn.Module):
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, d)
         q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
-        steps = self.step_tokens(q_obs, text_emb[:, None], q_steps)  # (B, Q, T, d)
+        steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]
         has_vqa = K.VQA_ANSWER in batch and self.text_head is not None
@@ -305,7 +317,7 @@ class HaloPolicy(nn.Module):
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
         obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
-        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps))
+        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
         self._pending_obs = obs_emb
         self._step += c.stride
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean

@@ -1,7 +1,15 @@
 """Policies by name: each is a PolicyConfig recipe on the shared network (no copied training loops).
 
-`halo`: top-k retrieval (the paper's method); `standard_transformer`: full attention over the
-memory (the paper's Standard Transformer); `no_memory`: the same network with an empty memory.
+- `halo`: top-k retrieval (the paper's method), co-trained on VQA when given a question file;
+  `halo_no_vqa`: the same network, which `halo bench` trains without one (the paper's ablation).
+- `standard_transformer`: full attention over the memory (the paper's Standard Transformer).
+- Sparse attention in place of top-k, at the same budget k (models/attention.py): `window`,
+  `strided`, `hierarchical`, `gated`.
+- `smt`: Scene Memory Transformer-like, the history pooled by attention into one embedding.
+- `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
+  attend to the cached states of the last two segments (16 strides) of entries.
+- Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the
+  privileged hidden variable, `Task.oracle_features`, at every query).
 """
 
 from __future__ import annotations
@@ -42,4 +50,10 @@ def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig
 
 register_policy("halo", attention="topk", use_memory=True)
 register_policy("standard_transformer", attention="full", use_memory=True)
+register_policy("halo_no_vqa", attention="topk", use_memory=True)
 register_policy("no_memory", attention="none", use_memory=False)
+register_policy("oracle", attention="none", use_memory=False, oracle_dim=4)  # envs.base.ORACLE_DIM
+for _name in ("window", "strided", "hierarchical", "gated"):
+    register_policy(_name, attention=_name, use_memory=True)
+register_policy("smt", attention="pooled", use_memory=True)
+register_policy("transformer_xl", attention="none", use_memory=True, window=48)

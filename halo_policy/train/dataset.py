@@ -36,6 +36,7 @@ class EpisodeArrays:
     augmented: list = field(default_factory=list)  # photometrically augmented copies of `features`
     # VQA co-training: (frame index, question Qwen3 ids, answer indices ending in EOS) per question
     vqa: list = field(default_factory=list)
+    oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -49,8 +50,9 @@ class EpisodeArrays:
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
-                  augmented_caches=()):
-    """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file."""
+                  augmented_caches=(), oracle: bool = False):
+    """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
+    `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
     store = DatasetStore(data_dir)
     out = []
     for i in store.existing_indices():
@@ -68,6 +70,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             proprio, actions = ep.read("proprio"), ep.read("actions")
             text = np.asarray(encode_text(ep.instruction, max_text_tokens), np.int64)
             success = bool(ep.success)
+            oracle_feats = _oracle_features(path, ep, frame_steps) if oracle else None
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -78,10 +81,21 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
         if not np.all(np.isfinite(feats)):
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
-        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies))
+        out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
+                                 oracle=oracle_feats))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
+
+
+def _oracle_features(path, ep, frame_steps) -> np.ndarray:
+    from halo_policy.envs.registry import replay_task
+
+    if not ep.hidden:
+        raise ValueError(f"{path}: the episode records no hidden variable, so the oracle policy has no input; "
+                         "it needs episodes collected in our simulated tasks")
+    task = replay_task(ep.task, ep.preset, ep.hidden, ep.events)
+    return np.stack([task.oracle_features(int(s)) for s in frame_steps]).astype(np.float32)
 
 
 def split_episodes(episodes, val_fraction: float, seed: int):
@@ -161,6 +175,11 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
+    if all(e.oracle is not None for e in episodes):
+        oracle = np.zeros((B, Q, episodes[0].oracle.shape[1]), np.float32)
+        for b, e in enumerate(episodes):
+            oracle[b] = e.oracle[np.searchsorted(e.frame_steps, q_steps[b])]
+        batch[K.QUERY_ORACLE] = torch.from_numpy(oracle)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
         add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride)

@@ -188,7 +188,7 @@ def train(spec: TrainSpec) -> dict:
     augmented = [build_cache(spec.data, AugmentedBackbone(backbone, k), progress=spec.progress and rank == 0)
                  for k in range(cfg.augment_copies)]
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
-                             augmented_caches=augmented)
+                             augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume and "binary_actions" not in spec.policy_overrides:
         policy_cfg = dataclasses.replace(policy_cfg, binary_actions=binary_action_dims(episodes))

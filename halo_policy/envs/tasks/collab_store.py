@@ -176,6 +176,11 @@ class CollabStore(Task):
 
     memory_failure = "wrong count: stored the green block with another number of purple ones in"
 
+    def oracle_features(self, step: int) -> np.ndarray:
+        total, partner = self.config.total, self.hidden["partner_blocks"]
+        robot = len(self.events_before("robot_stored_block", step))
+        return np.array([partner / total, robot / total, float(partner + robot >= total), 0.0], np.float32)
+
     def milestones(self) -> list[tuple[str, bool]]:
         robot = sum(b in self.stored for b in self.pile)
         need = self.config.total - self.hidden["partner_blocks"]

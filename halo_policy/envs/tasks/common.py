@@ -16,6 +16,13 @@ def check_positive(config, *names: str) -> None:
             raise ValueError(f"{type(config).__name__}.{name} must be positive, got {value!r}")
 
 
+def one_hot(index: int, size: int = 4) -> np.ndarray:
+    """Oracle features of a categorical hidden variable (at most `size` options)."""
+    out = np.zeros(size, np.float32)
+    out[int(index)] = 1.0
+    return out
+
+
 def in_disc(pos, centre, radius: float) -> bool:
     return float(np.hypot(pos[0] - centre[0], pos[1] - centre[1])) < radius
 

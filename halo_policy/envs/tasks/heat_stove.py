@@ -111,6 +111,14 @@ class HeatStove(Task):
 
     memory_failure = "wrong timing: turned the stove off too early or too late"
 
+    def oracle_features(self, step: int) -> np.ndarray:
+        on = self.events_before("stove_on", step)
+        if not on:
+            return np.zeros(4, np.float32)
+        done = (step - on[0]) / self.heat_steps  # the share of the heating done
+        return np.array([1.0, done, float(done >= 1.0), float(bool(self.events_before("stove_off", step)))],
+                        np.float32)
+
     def milestones(self) -> list[tuple[str, bool]]:
         return [("stove on (first press)", self.hidden["on_step"] is not None),
                 ("stove off (second press)", self.off_step is not None)]

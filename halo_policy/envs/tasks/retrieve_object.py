@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc, one_hot
 
 TARGET_RGBA = (0.85, 0.1, 0.1, 1)
 COVER_HALF, COVER_HEIGHT, KNOB_HALF = 0.036, 0.07, 0.015
@@ -127,6 +127,9 @@ class RetrieveObject(Task):
         self.target_at_goal |= bool(self.target_lifted and in_disc(target, GOAL_XY, GOAL_RADIUS))
 
     memory_failure = "wrong location: lifted the other cover"
+
+    def oracle_features(self, step: int) -> np.ndarray:
+        return one_hot(self.hidden["target_slot"])
 
     def milestones(self) -> list[tuple[str, bool]]:
         return [("cover lift", self.lifted is not None), ("cover set aside", self.uncovered),

@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc, one_hot
 
 BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
 PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
@@ -117,6 +117,9 @@ class ReturnToContainer(Task):
         return None if self.placed is None else self.placed == self.hidden["source_plate"]
 
     memory_failure = "wrong container: placed on another plate"
+
+    def oracle_features(self, step: int) -> np.ndarray:
+        return one_hot(self.hidden["source_plate"])
 
     def milestones(self) -> list[tuple[str, bool]]:
         names = ("block grasp on the plate", "block placed in the sink", "block grasp in the sink",

@@ -142,6 +142,10 @@ class StoreNObjects(Task):
 
     memory_failure = "wrong count: pressed the button with another number stored"
 
+    def oracle_features(self, step: int) -> np.ndarray:
+        n, stored = self.hidden["num_to_store"], len(self.events_before("stored_block", step))
+        return np.array([stored / 4, (n - stored) / 4, float(stored >= n), 0.0], np.float32)
+
     def milestones(self) -> list[tuple[str, bool]]:
         n, stored = self.hidden["num_to_store"], len(self.stored)
         return [(f"block {i + 1} stored", stored > i) for i in range(n)] + [
