@@ -160,11 +160,16 @@ def _cmd_vqa(args) -> None:
     from halo_policy.vqa import LLMConfig, VQASpec, format_summary, generate_vqa
 
     _require_dataset(args.data)
+    if (args.out is None) == (args.audit_only is None):
+        raise ValueError("halo vqa: give --out FILE (generate) or --audit-only FILE [FILE ...] (audit existing files)")
+    if args.audit_only is not None:
+        return _audit_vqa(args.audit_only, args.data)
     llm = LLMConfig(model=args.model, judge_model=args.judge_model, base_url=args.base_url,
                     api_key_env=args.api_key_env, max_tokens=args.max_tokens,
                     frames_per_request=args.frames_per_request, context_frames=args.context_frames,
                     concurrency=args.concurrency, max_attempts=args.max_attempts,
-                    response_format=args.response_format, cache_dir=Path(args.cache) if args.cache else None)
+                    response_format=args.response_format, cache_dir=Path(args.cache) if args.cache else None,
+                    pipeline=args.pipeline, images=args.images, timeout_s=args.timeout)
     spec = VQASpec(data=Path(args.data), out=Path(args.out), backend=args.backend, seed=args.seed,
                    questions_per_episode=args.questions_per_episode, episodes=args.episodes,
                    summary=Path(args.summary) if args.summary else None, llm=llm,
@@ -172,6 +177,21 @@ def _cmd_vqa(args) -> None:
     summary = generate_vqa(spec)
     print(format_summary(summary))
     print(f"pairs written to {spec.out}, summary to {spec.summary_path}")
+    if args.audit:
+        _audit_vqa([args.out], args.data)
+
+
+def _audit_vqa(files: list[str], data: str) -> None:
+    """Audit question files against the dataset's ground truth: a table each, JSON + PNG beside each file."""
+    from halo_policy.vqa.audit import audit_file, audit_paths, format_audit, write_audit
+
+    for file in files:
+        report = audit_file(file, data)
+        json_path, png_path = audit_paths(file)
+        write_audit(report, json_path, png_path)
+        print(format_audit(report))
+        print(format_audit(report, "kept"))
+        print(f"audit written to {json_path} and {png_path}")
 
 
 def _cmd_run(args) -> None:
@@ -336,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("vqa", help="generate and judge question-answer pairs about a dataset's episodes")
     q.add_argument("--data", required=True)
-    q.add_argument("--out", required=True, help="question file (JSON lines; gzip when it ends in .gz)")
+    q.add_argument("--out", default=None, help="question file to write (JSON lines; gzip when it ends in .gz)")
     q.add_argument("--backend", default="offline", choices=("offline", "openai"))
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--questions-per-episode", type=int, default=800,
@@ -355,6 +375,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--max-attempts", type=int, default=2, help="openai: tries per request when a reply is malformed")
     q.add_argument("--response-format", default="json_object", choices=("json_object", "json_schema", "none"))
     q.add_argument("--cache", default=None, help="openai: request cache directory (default: .vqa_cache beside --out)")
+    q.add_argument("--pipeline", default="stagewise", choices=("stagewise", "single_prompt"),
+                   help="openai: the paper's stages, or the baseline: the whole raw trajectory in one prompt")
+    q.add_argument("--images", action="store_true", help="single_prompt: also send every frame as an image")
+    q.add_argument("--timeout", type=float, default=120.0, help="openai: seconds per request (slow local servers)")
+    q.add_argument("--audit", action="store_true",
+                   help="then audit the pairs against the ground truth (<out stem>.audit.json and .png)")
+    q.add_argument("--audit-only", nargs="+", default=None, metavar="FILE",
+                   help="audit existing question files of --data instead of generating")
     q.add_argument("--perception", default=None, metavar="openai|MODULE:CLASS",
                    help="stage 1 plug-in for data without annotations (imported): a vision model or your detector")
     q.add_argument("--perception-option", action="append", metavar="KEY=VALUE",

@@ -128,7 +128,7 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
     if spec.backend == "offline":
         records = offline_records(descs, profile, spec.questions_per_episode, spec.seed)
     else:
-        backend = OpenAIBackend(spec.llm, spec.cache_dir)
+        backend = OpenAIBackend(spec.llm, spec.cache_dir, data=spec.data)
         records = backend.run(descs, profile, spec.questions_per_episode, spec.seed)
         backend_info = backend.summary()
     judge_question_priors(records)

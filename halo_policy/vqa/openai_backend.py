@@ -6,6 +6,12 @@ nothing. A reply that does not parse is retried a bounded number of times with a
 wrong (a new request, cached in turn); after that it is recorded in the run summary and skipped.
 Server errors (unreachable, refused key, unknown model) stop the run with one clear message; what
 was cached until then is kept.
+
+Two pipelines (``LLMConfig.pipeline``): ``stagewise``, the paper's (the describer's text, a few query
+frames per request, then the judge), and ``single_prompt``, the paper's baseline: one request per
+episode hands the model the whole raw trajectory (per-frame proprioception, actions, object positions
+and boxes as compact text; optionally the frames as images) with every query frame, and its pairs are
+not judged.
 """
 
 from __future__ import annotations
@@ -23,13 +29,16 @@ import numpy as np
 
 from halo_policy.vqa.describe import EpisodeDescription
 from halo_policy.vqa.families import NA
-from halo_policy.data.store import write_json
+from halo_policy.data.store import DatasetStore, write_json
 from halo_policy.vqa.io import VQAError, VQARecord
 from halo_policy.vqa.judge import KEEP_SCORE
-from halo_policy.vqa.prompts import generation_messages, generation_schema, judge_messages, judge_schema
+from halo_policy.vqa.prompts import (
+    generation_messages, generation_schema, judge_messages, judge_schema, raw_trajectory, single_prompt_messages,
+)
 from halo_policy.vqa.tasks import TaskProfile
 
 RESPONSE_FORMATS = ("json_object", "json_schema", "none")
+PIPELINES = ("stagewise", "single_prompt")
 FAMILY_WORDS = {"count": "counting", "how many": "counting", "locat": "location", "box": "location",
                 "time": "time_frame", "when": "time_frame", "event": "events", "relation": "relation",
                 "left": "relation", "right": "relation", "nearest": "relation"}
@@ -51,6 +60,8 @@ class LLMConfig:
     client_retries: int = 1  # the client's own retries on connection errors and 5xx
     response_format: str = "json_object"
     cache_dir: Path | None = None
+    pipeline: str = "stagewise"  # or "single_prompt": the whole raw trajectory in one request per episode
+    images: bool = False  # single_prompt: attach every frame of every camera as an image (vision endpoints)
 
     def __post_init__(self):
         for name in ("max_tokens", "frames_per_request", "concurrency", "max_attempts"):
@@ -61,12 +72,16 @@ class LLMConfig:
         if self.response_format not in RESPONSE_FORMATS:
             raise ValueError(f"LLMConfig.response_format must be one of {', '.join(RESPONSE_FORMATS)}, "
                              f"got {self.response_format!r}")
+        if self.pipeline not in PIPELINES:
+            raise ValueError(f"LLMConfig.pipeline must be one of {', '.join(PIPELINES)}, got {self.pipeline!r}")
+        if self.images and self.pipeline != "single_prompt":
+            raise ValueError("LLMConfig.images needs pipeline='single_prompt' (the stage-wise pipeline sends text)")
 
     def header(self) -> dict[str, Any]:
         return {"model": self.model, "judge_model": self.judge_model or self.model, "base_url": self.base_url,
                 "max_tokens": self.max_tokens, "temperature": self.temperature,
                 "frames_per_request": self.frames_per_request, "context_frames": self.context_frames,
-                "response_format": self.response_format}
+                "response_format": self.response_format, "pipeline": self.pipeline, "images": self.images}
 
 
 class MalformedReply(ValueError):
@@ -211,15 +226,30 @@ def _camera(description: Any, cameras: list[str]) -> str | None:
     return found[0] if found else None
 
 
+def _png_url(image: np.ndarray) -> str:
+    """An (H, W, 3) uint8 frame as a PNG data URL (the chat protocol's image part)."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
 # ----------------------------------------------------------------------------- the run
 
 
 class OpenAIBackend:
     name = "openai"
 
-    def __init__(self, cfg: LLMConfig, cache_dir: Path) -> None:
+    def __init__(self, cfg: LLMConfig, cache_dir: Path, data: Path | None = None) -> None:
         self.cfg = cfg
         self.chat = CachedChat(cfg, cache_dir)
+        self.data = data  # the dataset directory: the single prompt reads the raw trajectory from it
+        if cfg.pipeline == "single_prompt" and data is None:
+            raise ValueError("the single_prompt pipeline needs the dataset directory (data=...)")
 
     def _ask(self, model: str, messages: list[dict], schema: dict, parse, where: dict):
         """Send, parse strictly, retry with a correction; None (recorded in stats) once attempts are spent."""
@@ -270,16 +300,43 @@ class OpenAIBackend:
                 records[i].reason = "kept by the judge" if records[i].kept else "skipped by the judge"
         return records
 
+    def _single(self, desc: EpisodeDescription, profile: TaskProfile, frames: list[int]) -> list[VQARecord]:
+        """The baseline: the whole raw trajectory and every query frame in one request, not judged."""
+        with DatasetStore(self.data).open_episode(desc.episode) as ep:
+            trajectory = raw_trajectory(desc, profile, ep.read("proprio"), ep.read("actions"),
+                                        ep.read("object_positions"))
+            images = [(f, cam, _png_url(ep.frames(cam)[f])) for f in range(desc.num_frames)
+                      for cam in desc.cameras] if self.cfg.images else None
+        messages = single_prompt_messages(desc, profile, trajectory, frames, images)
+        gen = self._ask(self.cfg.model, messages, generation_schema(len(frames)),
+                        lambda text: parse_generation(text, len(frames)),
+                        {"episode": desc.episode, "query_frames": frames, "stage": "single_prompt"})
+        if gen is None:
+            return []
+        records = []
+        for f, r in zip(frames, gen):
+            answer = r["answer"].strip()
+            na = answer.upper() == NA
+            records.append(VQARecord(
+                episode=desc.episode, query_frame=f, query_step=int(desc.frame_steps[f]),
+                camera=_camera(r.get("description-of-query"), desc.cameras),
+                family=_family(r.get("description-of-query")), question=r["query"].strip(), answer=answer,
+                answer_type="text", value=None, score=2 if na else None, kept=not na,
+                reason="N/A: nothing to remember at this frame" if na else "single prompt: not judged"))
+        return records
+
     def run(self, descs: list[EpisodeDescription], profile: TaskProfile, questions_per_episode: int,
             seed: int) -> list[VQARecord]:
         jobs = []
+        single = self.cfg.pipeline == "single_prompt"
         for desc in descs:
             rng = np.random.default_rng([seed, desc.episode])
             frames = [int(f) for f in rng.integers(desc.num_frames, size=questions_per_episode)]
-            k = self.cfg.frames_per_request
+            k = len(frames) if single else self.cfg.frames_per_request
             jobs += [(desc, sorted(frames[i:i + k])) for i in range(0, len(frames), k)]
+        work = self._single if single else self._chunk
         with ThreadPoolExecutor(max_workers=self.cfg.concurrency) as pool:
-            futures = [pool.submit(self._chunk, desc, profile, frames) for desc, frames in jobs]
+            futures = [pool.submit(work, desc, profile, frames) for desc, frames in jobs]
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)
             failed = [f for f in done if f.exception() is not None]
             if failed:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 
-from halo_policy.vqa.describe import EpisodeDescription
+from halo_policy.vqa.describe import EpisodeDescription, format_box
 from halo_policy.vqa.tasks import TaskProfile
 
 GENERATION_SYSTEM = """\
@@ -125,3 +125,85 @@ def judge_schema(n: int) -> dict:
 def _results_schema(item: dict, n: int) -> dict:
     return {"type": "object", "additionalProperties": False, "required": ["results"],
             "properties": {"results": {"type": "array", "items": item, "minItems": n, "maxItems": n}}}
+
+
+# ----------------------------------------------------------------------------- the single-prompt baseline
+
+SINGLE_PROMPT_SYSTEM = """\
+You write memory questions that train a robot policy. You are given a task instruction, a description \
+of the task, and the whole raw trajectory of one episode: for every recorded frame its control step, \
+the robot's proprioception (hand position x, y, z in cm, finger gap in mm, gripper command: -1 open, \
+1 closed), the mean action it executed until the next frame (hand displacement x, y, z and gripper, in \
+hundredths of the [-1, 1] range), the world position (x, y, z in cm) of every annotated object, and, \
+per camera, the visible objects with their bounding boxes [x_min, y_min, x_max, y_max] in image pixels.{images} No summary of the task events is given: work \
+them out from the trajectory yourself. You are also given a list of QUERY-FRAME INDEXES.
+
+For each QUERY-FRAME INDEX, in the order given:
+1. Work out what has happened in the episode up to that frame.
+2. Write ONE question the robot could answer at that frame only by remembering earlier observations \
+(up to and including the query frame, never later ones): how many objects of a kind a camera saw, the \
+bounding box of an object in a frame and camera, which task events had happened, between which frames \
+an event happened, or where one object was relative to another. Ask only what helps to solve the task; \
+refer to frames by number ("frame 12"); name the camera when the answer depends on it.
+3. Answer from the given information only, in as few words as possible: a number ("2"), a box \
+("[12, 30, 18, 36]"), a short list of events ("covers lowered, lifted cover 1"), a time frame \
+("frames 10-20") or a word ("left"). If nothing task-relevant can be asked or answered, answer "N/A".
+
+Reply with one JSON object and nothing else:
+{{"results": [{{"description-of-query": "<counting | location | task events | time frame | relation>, \
+<camera or none>", "query": "<the question>", "answer": "<the concise answer>"}}, ...]}}
+with exactly one entry per QUERY-FRAME INDEX, in the order of the list."""
+
+IMAGES_NOTE = (" After the text come the camera images of every frame, each labelled with its frame number "
+               "and camera.")
+
+
+def _ints(values, scale: float) -> str:
+    return ", ".join(str(int(round(float(v) * scale)) or 0) for v in values)
+
+
+def raw_trajectory(desc: EpisodeDescription, profile: TaskProfile, proprio, actions, positions) -> str:
+    """One compact line per frame: step, proprio, mean action to the next frame, object positions, boxes
+(integers: centimetres, millimetres for the finger gap, hundredths for actions; velocities left out).
+
+    ``proprio`` (T, 8), ``actions`` (T, 4) and ``positions`` (T, O, 3) are the episode's per-step arrays.
+    """
+    names = [profile.object_words(n) for n in desc.object_names]
+    T = len(actions)
+    lines = []
+    for f in range(desc.num_frames):
+        step = int(desc.frame_steps[f])
+        end = int(desc.frame_steps[f + 1]) if f + 1 < desc.num_frames else T
+        p = proprio[min(step, T - 1)]
+        act = actions[min(step, T - 1): max(end, step + 1)].mean(axis=0)
+        parts = [f"frame {f} (step {step})",
+                 f"hand ({_ints(p[:3], 100)}) gap {_ints(p[6:7], 1000)} grip {_ints(p[7:8], 1)}",
+                 f"action [{_ints(act, 100)}]",
+                 "objects " + ", ".join(f"{n} ({_ints(positions[min(step, T - 1), o], 100)})"
+                                        for o, n in enumerate(names))]
+        for c, cam in enumerate(desc.cameras):
+            seen = [f"{names[o]} {format_box(desc.boxes[f, c, o])}" for o in range(len(names)) if desc.visible[f, c, o]]
+            parts.append(f"{cam}: {', '.join(seen) if seen else 'none'}")
+        lines.append(" | ".join(parts))
+    return "\n".join(lines)
+
+
+def single_prompt_messages(desc: EpisodeDescription, profile: TaskProfile, trajectory: str,
+                           query_frames: list[int], images: list[tuple[int, str, str]] | None = None) -> list[dict]:
+    """The whole raw trajectory and every query frame of one episode in one request.
+
+    ``images``: (frame, camera, data URL) to attach as image parts (for endpoints that take images).
+    """
+    text = (f"TASK INSTRUCTION: {desc.instruction}\n\n"
+            f"TASK DESCRIPTION: {profile.description}\n\n"
+            f"RAW TRAJECTORY (frame, control step, proprioception, action, object positions, then per camera "
+            f"the visible objects and their boxes):\n{trajectory}\n\n"
+            f"QUERY-FRAME INDEXES: {json.dumps(query_frames)}")
+    system = SINGLE_PROMPT_SYSTEM.format(images=IMAGES_NOTE if images else "")
+    if not images:
+        return [{"role": "system", "content": system}, {"role": "user", "content": text}]
+    parts: list[dict] = [{"type": "text", "text": text}]
+    for frame, camera, url in images:
+        parts += [{"type": "text", "text": f"frame {frame}, {camera} camera:"},
+                  {"type": "image_url", "image_url": {"url": url}}]
+    return [{"role": "system", "content": system}, {"role": "user", "content": parts}]
