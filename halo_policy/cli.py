@@ -126,7 +126,7 @@ def _cmd_train(args) -> None:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                    ("batch_size", args.batch_size), ("seed", args.seed),
                                    ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule),
-                                   ("early_stop_epochs", args.early_stop_epochs))
+                                   ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr))
                  if v is not None}
     policy_overrides = _parse_options(args.policy_option)
     if args.k is not None:
@@ -150,7 +150,7 @@ def _cmd_eval(args) -> None:
 
     result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
                       video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
-                      progress=not args.no_progress, weights=args.weights)
+                      progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble)
     print(format_eval(result))
     _write_json(args.out, result)
     print(f"written to {args.out}")
@@ -208,19 +208,26 @@ def _cmd_run(args) -> None:
     print(f"\nreport written to {spec.out / 'report.json'} and {spec.out / 'report.png'}")
 
 
+def _cmd_bench(args) -> None:
+    """The paper's tables on our tasks: every task x policy x seed cell trained and evaluated."""
+    from halo_policy.bench import BenchSpec, format_tables, run_bench
+
+    spec = BenchSpec(out=Path(args.out), preset=args.preset, tasks=args.tasks or [],
+                     **({"policies": args.policies} if args.policies else {}), seeds=args.seeds,
+                     episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
+                     jobs=args.jobs, workers=args.workers, progress=not args.no_progress)
+    results = run_bench(spec)
+    print()
+    print(format_tables(results))
+    print(f"written to {spec.out / 'results.json'}, results.md and results.png")
+
+
 # --- helpers ----------------------------------------------------------------------------------
 def _parse_options(items: list[str]) -> dict:
     """`KEY=VALUE` pairs; values parsed as JSON where they can be (numbers, booleans)."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    from halo_policy.stages import parse_options
+
+    return parse_options(items, "--policy-option")
 
 
 def _require_dataset(directory: str) -> None:
@@ -319,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int)
     t.add_argument("--max-minutes", type=float)
     t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float, help="peak learning rate of AdamW (after the warm-up)")
     t.add_argument("--early-stop-epochs", type=int, help="stop after this many epochs without a better validation")
     t.add_argument("--seed", type=int)
     t.add_argument("--k", type=int, help="top-k of the retrieval layers (halo)")
@@ -350,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, help="results JSON")
     ev.add_argument("--weights", default="last", choices=("best", "last"),
                     help="the last epoch's weights (default) or the best validation l1's")
+    ev.add_argument("--ensemble", type=float, default=None, metavar="DECAY",
+                    help="blend the overlapping action chunks, weight exp(-DECAY * age in queries)")
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)
@@ -400,6 +410,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(fn=_cmd_run)
+
+    csv = lambda text: [x for x in text.split(",") if x]  # noqa: E731
+    b = sub.add_parser("bench", help="the paper's tables: train and evaluate every task x policy x seed")
+    b.add_argument("--preset", default="quick", choices=PRESETS)
+    b.add_argument("--out", required=True)
+    b.add_argument("--tasks", type=csv, default=None, help="comma-separated (default: all five)")
+    b.add_argument("--policies", type=csv, default=None,
+                   help="comma-separated; NAME:key=value,... sets PolicyConfig fields, e.g. halo:k=4 "
+                        "(default: halo,halo_no_vqa,standard_transformer,no_memory,oracle)")
+    b.add_argument("--seeds", type=lambda t: [int(x) for x in csv(t)], default=[1], help="comma-separated, e.g. 1,2,3")
+    b.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 50)")
+    b.add_argument("--train-minutes", type=float, default=None, help="per cell (quick: 10; paper: no limit)")
+    b.add_argument("--eval-episodes", type=int, default=None, help="per cell (default 50)")
+    b.add_argument("--jobs", type=int, default=None, help="cells trained side by side (quick: 2)")
+    b.add_argument("--workers", type=int, default=2, help="collection workers")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(fn=_cmd_bench)
     return p
 
 

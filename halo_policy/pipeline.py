@@ -8,7 +8,6 @@ A rerun of the same command after a kill therefore continues where it stopped.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,49 +44,23 @@ class JobSpec:
         self.eval_episodes = p["eval_episodes"] if self.eval_episodes is None else self.eval_episodes
 
 
-def _read_json(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
 def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
-    from halo_policy.data.collect import CollectionSpec, collect
-    from halo_policy.eval.runner import evaluate
-    from halo_policy.data.store import write_json
-    from halo_policy.train import checkpoint as ckpt
-    from halo_policy.train.loop import TrainSpec, train
-    from halo_policy.vqa import VQASpec, generate_vqa
+    from halo_policy.stages import Cell, prepare_task, train_and_evaluate
 
-    data = spec.out / "data" / task
-    say(f"[{task}] demonstrations")
-    demos = collect(CollectionSpec(task=task, preset=spec.preset, episodes=spec.episodes, out=data, seed=spec.seed,
-                                   workers=spec.workers), progress=spec.progress)
-    questions = spec.out / "vqa" / f"{task}.jsonl.gz"
-    say(f"[{task}] VQA pairs")
-    vqa = _read_json(questions.with_name(f"{task}.summary.json")) if questions.is_file() else None
-    if vqa is None or vqa.get("episodes") != spec.episodes:
-        vqa = generate_vqa(VQASpec(data=data, out=questions, seed=spec.seed))
-    result = {"demonstrations": demos, "vqa": {k: vqa.get(k) for k in ("generated", "kept", "filtered_share")},
-              "policies": {}}
+    prepared = prepare_task(spec.out, task, spec.preset, spec.episodes, seed=spec.seed, workers=spec.workers,
+                            progress=spec.progress, say=say,
+                            augment_copies=spec.train_overrides.get("augment_copies", 2))
+    result = {"demonstrations": prepared.demonstrations,
+              "vqa": {k: prepared.vqa.get(k) for k in ("generated", "kept", "filtered_share")}, "policies": {}}
     for policy in POLICIES:
-        run_dir = spec.out / "runs" / task / policy
-        summary = _read_json(run_dir / "train_summary.json")
-        if summary is None:
-            say(f"[{task}] train {policy}")
-            overrides = ({"max_minutes": spec.train_minutes} if spec.train_minutes else {}) | spec.train_overrides
-            summary = train(TrainSpec(data=data, out=run_dir, policy=policy, preset=spec.preset,
-                                      resume=(run_dir / ckpt.STATE).exists(), progress=spec.progress,
-                                      train_overrides=overrides, policy_overrides=spec.policy_overrides,
-                                      vqa=questions if policy == "halo" else None))
-            write_json(run_dir / "train_summary.json", summary)
-        evaluation = _read_json(run_dir / "eval.json")
-        if evaluation is None or evaluation.get("num_episodes") != spec.eval_episodes:
-            say(f"[{task}] evaluate {policy}")
-            evaluation = evaluate(run_dir, episodes=spec.eval_episodes, workers=spec.workers, progress=spec.progress)
-            write_json(run_dir / "eval.json", evaluation)
-        result["policies"][policy] = {
-            "best_val_l1": summary["best_val_l1"], "train_minutes": summary["train_seconds"] / 60,
-            "success_rate": evaluation["success_rate"], "ci95": evaluation["ci95"],
-            "decision_accuracy": evaluation["decision_accuracy"], "mean_latency_ms": evaluation["mean_latency_ms"]}
+        record = train_and_evaluate(Cell(
+            task=task, policy=policy, seed=0, data=prepared.data, run_dir=spec.out / "runs" / task / policy,
+            preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
+            questions=prepared.questions, workers=spec.workers, progress=spec.progress,
+            train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides), say=say)
+        result["policies"][policy] = {k: record[k] for k in (
+            "best_val_l1", "train_minutes", "success_rate", "ci95", "decision_accuracy", "mean_latency_ms",
+            "memory_failure_rate", "manipulation_failure_rate")}
     return result
 
 

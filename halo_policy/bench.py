@@ -1,0 +1,267 @@
+"""`halo bench`: the paper's tables on our tasks, every cell (task x policy x seed) trained and
+evaluated in the shared harness (`halo_policy.stages`).
+
+Resumable: a cell whose evaluation exists is read back, an interrupted training resumes. One cell's
+failure is recorded with its error and the rest go on. Cells run `jobs` at a time, each in its own
+process with one torch thread (on 2 cores, two 1-thread trainings side by side ran as fast each as
+one 2-thread training alone).
+
+Writes OUT/results.json (one record per cell), OUT/results.md (Table I: methods x tasks with their
+memory type, the average and the failure shares; Table III: the retrieval ablations) and
+OUT/results.png (success per task and policy with 95% intervals).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# per preset: demonstrations per task, training minutes per cell, evaluation episodes, cells at a time.
+# quick: 25 cells (5 tasks x 5 policies) in under 3 hours on 2 cores, i.e. ~10 training minutes each
+BENCH_PRESETS = {
+    "quick": {"episodes": 50, "train_minutes": 10.0, "eval_episodes": 50, "jobs": 2},
+    "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 1},
+}
+DEFAULT_POLICIES = ("halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle")
+# Table III: retrieval in place of top-k, and HALO with other options (NAME:key=value)
+ABLATION_POLICIES = ("window", "strided", "hierarchical", "gated")
+EVAL_SECONDS_PER_EPISODE = 2.0  # for the estimate of the remaining time (measured: 1-2 s on quick tasks)
+
+
+@dataclass
+class BenchSpec:
+    out: Path
+    preset: str = "quick"
+    tasks: list[str] = field(default_factory=list)  # empty: every registered task
+    policies: list[str] = field(default_factory=lambda: list(DEFAULT_POLICIES))
+    seeds: list[int] = field(default_factory=lambda: [1])
+    episodes: int | None = None
+    train_minutes: float | None = None
+    eval_episodes: int | None = None
+    jobs: int | None = None
+    workers: int = 2  # collection workers
+    progress: bool = True
+    train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
+    policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
+
+    def __post_init__(self):
+        from halo_policy.envs import task_ids
+        from halo_policy.models.registry import policy_names
+        from halo_policy.stages import parse_policy
+
+        if self.preset not in BENCH_PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(BENCH_PRESETS)}")
+        p = BENCH_PRESETS[self.preset]
+        self.out = Path(self.out)
+        for name in ("episodes", "train_minutes", "eval_episodes", "jobs"):
+            if getattr(self, name) is None:
+                setattr(self, name, p[name])
+        self.tasks = list(self.tasks) or task_ids()
+        unknown = sorted(set(self.tasks) - set(task_ids()))
+        if unknown:
+            raise ValueError(f"unknown task(s) {unknown}; known: {', '.join(task_ids())}")
+        bad = [s for s in self.policies if parse_policy(s)[0] not in policy_names()]
+        if bad:
+            raise ValueError(f"unknown policy(s) {bad}; known: {', '.join(policy_names())}")
+        if not self.seeds or not self.policies:
+            raise ValueError("need at least one policy and one seed")
+        if self.jobs < 1 or self.eval_episodes < 1 or self.episodes < 2:
+            raise ValueError(f"jobs >= 1, eval_episodes >= 1 and episodes >= 2 needed; got {self.jobs}, "
+                             f"{self.eval_episodes}, {self.episodes}")
+
+
+def run_label(policy: str) -> str:
+    """A directory name for a policy spec: 'halo:k=4' -> 'halo__k4'."""
+    name, _, options = policy.partition(":")
+    return name + ("__" + options.replace("=", "").replace(",", "_") if options else "")
+
+
+def _cells(spec: BenchSpec, prepared: dict) -> list:
+    from halo_policy.stages import Cell
+
+    return [Cell(task=t, policy=p, seed=s, data=prepared[t].data,
+                 run_dir=spec.out / "runs" / t / run_label(p) / f"seed{s}", preset=spec.preset,
+                 train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
+                 questions=prepared[t].questions, workers=1, progress=False,
+                 train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides)
+            for t in spec.tasks for p in spec.policies for s in spec.seeds]
+
+
+def _done(cell) -> bool:
+    from halo_policy.stages import read_json
+
+    ev = read_json(cell.run_dir / "eval.json")
+    return ev is not None and ev.get("num_episodes") == cell.eval_episodes
+
+
+def estimate_minutes(spec: BenchSpec, todo: int) -> float:
+    """Minutes the cells still to run should take: training budget plus evaluation, `jobs` at a time."""
+    per_cell = (spec.train_minutes or 20.0) + spec.eval_episodes * EVAL_SECONDS_PER_EPISODE / 60
+    return per_cell * -(-todo // spec.jobs)
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_cell(cell) -> dict[str, Any]:
+    from halo_policy.stages import train_and_evaluate
+
+    try:
+        return train_and_evaluate(cell, say=lambda *_: None)
+    except Exception as e:  # noqa: BLE001 - one cell's failure is recorded, the bench goes on
+        return {"task": cell.task, "policy": cell.policy, "seed": cell.seed, "error": f"{type(e).__name__}: {e}"}
+
+
+def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
+    """Run (or resume) every cell; writes results.json, results.md and results.png in spec.out."""
+    from tqdm import tqdm
+
+    from halo_policy.data.store import write_json
+    from halo_policy.stages import VQA_POLICIES, parse_policy, prepare_task
+
+    started = time.perf_counter()
+    with_vqa = any(parse_policy(p)[0] in VQA_POLICIES for p in spec.policies)
+    prepared = {t: prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers, vqa=with_vqa,
+                                progress=spec.progress, say=say,
+                                augment_copies=spec.train_overrides.get("augment_copies", 2)) for t in spec.tasks}
+    cells = _cells(spec, prepared)
+    todo = [c for c in cells if not _done(c)]
+    say(f"{len(cells)} cells, {len(cells) - len(todo)} already done; {len(todo)} to run, {spec.jobs} at a time: "
+        f"about {estimate_minutes(spec, len(todo)):.0f} min")
+    records: dict[tuple, dict] = {}
+    bar = tqdm(total=len(cells), desc="bench", unit="cell", disable=not spec.progress)
+    for c in cells:
+        if _done(c):
+            records[(c.task, c.policy, c.seed)] = _run_cell(c)  # reads the saved results back
+            bar.update()
+    if spec.jobs == 1:
+        for c in todo:
+            records[(c.task, c.policy, c.seed)] = _run_cell(replace(c, progress=spec.progress))
+            bar.update()
+    else:
+        with cf.ProcessPoolExecutor(spec.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+            futures = {pool.submit(_run_cell, c): c for c in todo}
+            for fut in cf.as_completed(futures):
+                c = futures[fut]
+                records[(c.task, c.policy, c.seed)] = rec = fut.result()
+                bar.update()
+                bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: " +
+                                    (f"{rec['success_rate']:.2f}" if "error" not in rec else "error"))
+    bar.close()
+    ordered = [records[(c.task, c.policy, c.seed)] for c in cells]
+    for r in ordered:
+        if "error" in r:
+            say(f"cell failed: {r['task']} {r['policy']} seed {r['seed']}: {r['error']}")
+    results = {"preset": spec.preset, "tasks": spec.tasks, "policies": spec.policies, "seeds": spec.seeds,
+               "episodes": spec.episodes, "eval_episodes": spec.eval_episodes, "train_minutes": spec.train_minutes,
+               "wall_minutes": (time.perf_counter() - started) / 60, "records": ordered}
+    write_json(spec.out / "results.json", results)
+    (spec.out / "results.md").write_text(format_tables(results))
+    plot_results(results, spec.out / "results.png")
+    return results
+
+
+# --- tables ---------------------------------------------------------------------------------------
+def aggregate(records: list[dict], task: str, policy: str) -> dict[str, Any] | None:
+    """Mean success over seeds, its spread, and the Wilson interval of all episodes pooled."""
+    from halo_policy.eval.metrics import wilson_interval
+
+    rs = [r for r in records if r["task"] == task and r["policy"] == policy and "error" not in r]
+    if not rs:
+        return None
+    rates = [r["success_rate"] for r in rs]
+    succ, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
+
+    def mean_of(key):
+        vals = [r[key] for r in rs if r.get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {"success": float(np.mean(rates)), "std": float(np.std(rates)), "seeds": len(rs),
+            "ci95": list(wilson_interval(succ, n)), "memory_failure_rate": mean_of("memory_failure_rate"),
+            "manipulation_failure_rate": mean_of("manipulation_failure_rate")}
+
+
+def _cell_text(a: dict | None) -> str:
+    if a is None:
+        return "failed"
+    if a["seeds"] > 1:
+        return f"{a['success']:.2f} ± {a['std']:.2f}"
+    return f"{a['success']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
+
+
+def _table(results: dict, policies: list[str]) -> list[str]:
+    from halo_policy.envs import get_spec
+
+    tasks = results["tasks"]
+    head = ["method", *(f"{t.removesuffix('-v0')} ({get_spec(t).memory_type})" for t in tasks), "average",
+            "memory fail", "manip. fail"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in policies:
+        aggs = [aggregate(results["records"], t, p) for t in tasks]
+        ok = [a for a in aggs if a is not None]
+        avg = lambda key: (f"{np.mean([a[key] for a in ok if a[key] is not None]):.2f}"  # noqa: E731
+                           if ok and any(a[key] is not None for a in ok) else "n/a")
+        lines.append("| " + " | ".join([p, *(_cell_text(a) for a in aggs), avg("success"),
+                                        avg("memory_failure_rate"), avg("manipulation_failure_rate")]) + " |")
+    return lines
+
+
+def format_tables(results: dict) -> str:
+    """results.md: Table I (methods) and Table III (retrieval ablations, with halo for reference)."""
+    ablations = [p for p in results["policies"] if p.partition(":")[0] in ABLATION_POLICIES or ":" in p]
+    methods = [p for p in results["policies"] if p not in ablations]
+    seeds = ", ".join(map(str, results["seeds"]))
+    cell = "mean ± std over seeds" if len(results["seeds"]) > 1 else "success rate [95% Wilson interval]"
+    out = [f"# halo bench, preset {results['preset']}", "",
+           f"{results['episodes']} demonstrations per task, {results['eval_episodes']} evaluation episodes per cell, "
+           f"seeds {seeds}, {results['train_minutes'] or 'the preset'} training minutes per cell; cells: {cell}. "
+           "Failure columns: shares of all episodes (docs/failures.md), averaged over tasks.", "",
+           "## Table I: success rate per task", "", *_table(results, methods)]
+    if ablations:
+        ref = [p for p in ("halo",) if p in results["policies"]]
+        out += ["", "## Table III: retrieval ablations", "", *_table(results, ref + ablations)]
+    failed = [r for r in results["records"] if "error" in r]
+    if failed:
+        out += ["", "## Failed cells", ""] + [f"- {r['task']} {r['policy']} seed {r['seed']}: {r['error']}"
+                                             for r in failed]
+    return "\n".join(out) + "\n"
+
+
+def plot_results(results: dict, path: Path) -> Path:
+    """Success per task (groups) and policy (bars), with the pooled 95% Wilson interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks, policies = results["tasks"], results["policies"]
+    x = np.arange(len(tasks))
+    width = 0.8 / len(policies)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(tasks) * len(policies) + 3), 4.0))
+    for i, p in enumerate(policies):
+        aggs = [aggregate(results["records"], t, p) for t in tasks]
+        rates = np.array([a["success"] if a else np.nan for a in aggs])
+        lo = [a["success"] - a["ci95"][0] if a else 0 for a in aggs]
+        hi = [a["ci95"][1] - a["success"] if a else 0 for a in aggs]
+        ax.bar(x + (i - (len(policies) - 1) / 2) * width, rates, width, yerr=[np.maximum(lo, 0), np.maximum(hi, 0)],
+               capsize=2, label=p)
+    ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(f"halo bench ({results['preset']}): {results['eval_episodes']} episodes per cell, "
+                 f"seeds {', '.join(map(str, results['seeds']))}", fontsize=10)
+    ax.legend(fontsize=8, ncol=min(len(policies), 4))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,59 @@
+"""`halo bench` at toy size: every cell trained and evaluated, tables written, a failing cell
+recorded while the others go on, and a rerun resumes from what is on disk."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from halo_policy.bench import BenchSpec, estimate_minutes, format_tables, run_bench, run_label
+from halo_policy.stages import parse_policy
+
+TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
+FAST = {"epochs": 1, "batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.34,
+        "augment_copies": 0, "vqa_questions": 2}
+TASK = "RetrieveObject-v0"
+
+
+def test_bench_cells_tables_failure_and_resume(tmp_path):
+    spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["halo", "no_memory", "window", "halo:k=2", "halo:bogus=1"],
+                     seeds=[1], episodes=3, eval_episodes=1, jobs=2, workers=1, progress=False,
+                     train_overrides=FAST, policy_overrides=TINY)
+    said = []
+    results = run_bench(spec, say=said.append)
+    records = {r["policy"]: r for r in results["records"]}
+    assert set(records) == set(spec.policies)
+    assert "unknown policy option" in records["halo:bogus=1"]["error"]  # recorded; the others ran
+    for p in ("halo", "no_memory", "window", "halo:k=2"):
+        r = records[p]
+        assert 0 <= r["success_rate"] <= 1 and r["episodes"] == 1 and r["seed"] == 1
+        assert {"memory_failure_rate", "manipulation_failure_rate", "train_minutes", "eval_seconds"} <= set(r)
+        assert (tmp_path / "runs" / TASK / run_label(p) / "seed1" / "eval.json").is_file()
+    config = json.loads((tmp_path / "runs" / TASK / "halo__k2" / "seed1" / "config.json").read_text())
+    assert config["policy"]["k"] == 2 and config["train"]["seed"] == 1
+    assert config["vqa"] is not None  # halo co-trains on the question file; the others do not
+    assert json.loads((tmp_path / "runs" / TASK / "window" / "seed1" / "config.json").read_text())["vqa"] is None
+    md = (tmp_path / "results.md").read_text()
+    assert "Table I" in md and "Table III" in md and "RetrieveObject (spatial)" in md and "Failed cells" in md
+    assert md == format_tables(json.loads((tmp_path / "results.json").read_text()))
+    assert (tmp_path / "results.png").stat().st_size > 1000
+    assert any("to run, 2 at a time" in s for s in said)
+
+    said.clear()
+    again = run_bench(spec, say=said.append)  # four cells are done: only the failing one is tried again
+    assert any("4 already done; 1 to run" in s for s in said)
+    assert [r.get("success_rate") for r in again["records"]] == [r.get("success_rate") for r in results["records"]]
+
+
+def test_bad_bench_arguments_are_named():
+    with pytest.raises(ValueError, match="NoSuchTask"):
+        BenchSpec(out="x", tasks=["NoSuchTask-v0"])
+    with pytest.raises(ValueError, match="nope"):
+        BenchSpec(out="x", policies=["nope"])
+    with pytest.raises(ValueError, match="key=value|KEY=VALUE"):
+        parse_policy("halo:k")
+    assert parse_policy("halo:k=4,window=12") == ("halo", {"k": 4, "window": 12})
+    quick = BenchSpec(out="x")
+    assert quick.jobs == 2 and quick.train_minutes == 10.0 and len(quick.tasks) == 5
+    assert estimate_minutes(quick, 25) == pytest.approx(13 * (10 + 50 * 2 / 60))
