@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -85,8 +84,7 @@ def _cmd_data_import(args) -> None:
           f"action {s['action_dim']}, {s['fps']:g} Hz, frames every {s['frame_every']} step(s)")
     for note in s["notes"]:
         print(f"note: {note}")
-    print(f"train on it: halo train --data {s['out']} --policy-option proprio_dim={s['proprio_dim']} "
-          f"--policy-option action_dim={s['action_dim']} --out RUN")
+    print(f"train on it: halo train --data {s['out']} --out RUN  (proprio and action sizes are read from the data)")
 
 
 def _cmd_data_export(args) -> None:

@@ -81,8 +81,10 @@ def lerobot_episodes(lengths=(24, 19, 21), h=48, w=64) -> list[dict]:
 def train_two_steps(data: Path, out: Path, proprio: int, action: int) -> dict:
     from halo_policy.train.loop import TrainSpec, train
 
-    return train(TrainSpec(data=data, out=out, progress=False, train_overrides=TWO_STEPS,
-                           policy_overrides=TINY | {"proprio_dim": proprio, "action_dim": action}))
+    result = train(TrainSpec(data=data, out=out, progress=False, train_overrides=TWO_STEPS, policy_overrides=TINY))
+    config = json.loads((out / "config.json").read_text())["policy"]  # the sizes come from the data
+    assert (config["proprio_dim"], config["action_dim"]) == (proprio, action)
+    return result
 
 
 def no_episodes(out: Path) -> bool:

@@ -165,7 +165,7 @@ class HaloPolicy(nn.Module):
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
         keep = torch.ones(c.proprio_dim)
-        keep[list(PROPRIO_VELOCITY)] = 0.0
+        keep[[i for i in PROPRIO_VELOCITY if i < c.proprio_dim]] = 0.0
         self.register_buffer("proprio_keep", keep, persistent=False)
         self.reset()
 

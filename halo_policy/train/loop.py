@@ -190,8 +190,11 @@ def train(spec: TrainSpec) -> dict:
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
-    if not spec.resume and "binary_actions" not in spec.policy_overrides:
-        policy_cfg = dataclasses.replace(policy_cfg, binary_actions=binary_action_dims(episodes))
+    if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
+        found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
+                 "binary_actions": binary_action_dims(episodes)}
+        policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
+                                                         if k not in spec.policy_overrides})
     vocab = None
     if spec.vqa is not None:
         from halo_policy.train.vqa_data import attach_vqa
