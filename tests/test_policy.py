@@ -54,7 +54,7 @@ def parallel_readouts(policy, batch):
 
 @pytest.mark.parametrize("attention,options", [
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
-    ("gated", {}), ("pooled", {}),
+    ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
 ])
 def test_streaming_equals_parallel(attention, options):

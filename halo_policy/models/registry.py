@@ -6,6 +6,8 @@
 - Sparse attention in place of top-k, at the same budget k (models/attention.py): `window`,
   `strided`, `hierarchical`, `gated`.
 - `smt`: Scene Memory Transformer-like, the history pooled by attention into one embedding.
+- `lstm`, `mamba`: the retrieval layers read the memory through a recurrent scan over the entries
+  (an LSTM; a pure-PyTorch selective state-space scan) instead of attention (models/recurrent.py).
 - `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
   attend to the cached states of the last two segments (16 strides) of entries.
 - Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the
@@ -56,4 +58,6 @@ register_policy("oracle", attention="none", use_memory=False, oracle_dim=4)  # e
 for _name in ("window", "strided", "hierarchical", "gated"):
     register_policy(_name, attention=_name, use_memory=True)
 register_policy("smt", attention="pooled", use_memory=True)
+register_policy("lstm", attention="lstm", use_memory=True)
+register_policy("mamba", attention="mamba", use_memory=True)
 register_policy("transformer_xl", attention="none", use_memory=True, window=48)

@@ -1,0 +1,76 @@
+"""Recurrent memories in place of retrieval (the paper's LSTM and Mamba baselines).
+
+The retrieval layer's memory values are read by a causal scan over the entries in time order
+instead of by attention: each step token receives the scan's state after the last entry it may see
+(beside dense attention over its own tokens). Streaming and the parallel pass scan the same
+entries, so they agree like every attention variant (tests/test_policy.py).
+
+- `lstm`: an LSTM over the entries.
+- `mamba`: a selective state-space scan (Mamba's S6 block: input-dependent step size, B and C, a
+  causal depthwise convolution and a SiLU gate), in pure PyTorch so it runs on the CPU; it is a
+  sequential loop over entries, which is fine at our memory lengths (hundreds of entries).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from halo_policy.models.attention import MemoryAttention, register_attention
+
+
+class _ScanMemory(MemoryAttention):
+    def scan(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) entries in time order -> (B, N, D) the state after each."""
+        raise NotImplementedError
+
+    def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
+        B, H, N, dh = mem_v.shape
+        states = self.scan(mem_v.transpose(1, 2).reshape(B, N, H * dh))  # (B, N, D)
+        seen = memory_mask.expand(B, -1, -1).sum(-1)  # (B, Lq): entries each query may see (a prefix)
+        last = (seen - 1).clamp_min(0)
+        summary = states.gather(1, last[..., None].expand(-1, -1, H * dh)) * (seen > 0)[..., None].float()
+        summary = summary.view(B, -1, H, dh).transpose(1, 2)  # (B, H, Lq, dh)
+        return self.attend_own(q, k_own, v_own, own_mask) + summary
+
+
+@register_attention("lstm")
+class LSTMMemory(_ScanMemory):
+    def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
+        super().__init__(d_model, n_heads, k, dropout)
+        self.lstm = nn.LSTM(d_model, d_model, batch_first=True)
+
+    def scan(self, x):
+        return self.lstm(x)[0]
+
+
+@register_attention("mamba")
+class MambaMemory(_ScanMemory):
+    def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0, state: int = 16,
+                 conv: int = 4):
+        super().__init__(d_model, n_heads, k, dropout)
+        inner = 2 * d_model
+        self.in_proj = nn.Linear(d_model, 2 * inner)
+        self.conv = nn.Conv1d(inner, inner, conv, groups=inner, padding=conv - 1)
+        self.x_proj = nn.Linear(inner, 1 + 2 * state)  # step size (shared rank 1), B, C
+        self.dt_proj = nn.Linear(1, inner)
+        self.A_log = nn.Parameter(torch.log(torch.arange(1, state + 1, dtype=torch.float32)).repeat(inner, 1))
+        self.D = nn.Parameter(torch.ones(inner))
+        self.out_proj = nn.Linear(inner, d_model)
+        self.state = state
+
+    def scan(self, x):
+        B, N, _ = x.shape
+        u, z = self.in_proj(x).chunk(2, dim=-1)  # (B, N, E) each
+        u = F.silu(self.conv(u.transpose(1, 2))[..., :N].transpose(1, 2))  # causal: drop the right padding
+        dt, Bs, Cs = self.x_proj(u).split([1, self.state, self.state], dim=-1)
+        dt = F.softplus(self.dt_proj(dt))  # (B, N, E)
+        A = -self.A_log.exp()  # (E, S)
+        h = x.new_zeros(B, u.shape[-1], self.state)
+        ys = []
+        for t in range(N):
+            h = torch.exp(dt[:, t, :, None] * A) * h + (dt[:, t] * u[:, t])[..., None] * Bs[:, t, None, :]
+            ys.append((h * Cs[:, t, None, :]).sum(-1))
+        y = torch.stack(ys, dim=1) + u * self.D
+        return self.out_proj(y * F.silu(z))
