@@ -20,7 +20,9 @@ from halo_policy.vqa.openai_backend import LLMConfig, OpenAIBackend
 from halo_policy.vqa.tasks import TaskProfile, profile_for
 
 BACKENDS = ("offline", "openai")
-QUESTIONS_PER_EPISODE = 800  # offline, quick preset: 25-40% filtered, so 50 demonstrations give ~20k-30k kept
+# offline, quick preset: ~75% are filtered (judge, then the question-prior pass), so 50 demonstrations
+# give ~20k-30k kept pairs (RetrieveObject: 24,349)
+QUESTIONS_PER_EPISODE = 2000
 
 
 @dataclass
@@ -36,6 +38,7 @@ class VQASpec:
     # stage (i) on data without privileged annotations (imported): "openai" or "module:Class" (vqa/perception.py)
     perception: str | None = None
     perception_options: dict[str, Any] = field(default_factory=dict)
+    workers: int = 2  # offline backend: episodes synthesised and judged side by side
 
     def __post_init__(self):
         self.data, self.out = Path(self.data), Path(self.out)
@@ -83,19 +86,32 @@ def describe_dataset(data: Path, describer: Describer, episodes: int | None = No
     return descs
 
 
-def offline_records(descs: list[EpisodeDescription], profile: TaskProfile, questions_per_episode: int,
-                    seed: int) -> list[VQARecord]:
+def _episode_records(desc: EpisodeDescription, profile: TaskProfile, questions_per_episode: int,
+                     seed: int) -> list[VQARecord]:
+    rng = random.Random(f"halo-vqa:{seed}:{desc.episode}")  # str seeds hash the same in every process
     records = []
-    for desc in descs:
-        rng = random.Random(f"halo-vqa:{seed}:{desc.episode}")  # str seeds hash the same in every process
-        for p in synthesize(desc, profile, questions_per_episode, rng):
-            j = judge_pair(desc, profile, p.question, p.query_frame, p.answer)
-            records.append(VQARecord(
-                episode=desc.episode, query_frame=p.query_frame, query_step=int(desc.frame_steps[p.query_frame]),
-                camera=p.question.camera, family=p.question.family, question=p.text, answer=p.answer,
-                answer_type=p.question.answer_type, value=p.value, score=j.score, kept=j.kept, reason=j.reason,
-                spec=p.question.spec()))
+    for p in synthesize(desc, profile, questions_per_episode, rng):
+        j = judge_pair(desc, profile, p.question, p.query_frame, p.answer)
+        records.append(VQARecord(
+            episode=desc.episode, query_frame=p.query_frame, query_step=int(desc.frame_steps[p.query_frame]),
+            camera=p.question.camera, family=p.question.family, question=p.text, answer=p.answer,
+            answer_type=p.question.answer_type, value=p.value, score=j.score, kept=j.kept, reason=j.reason,
+            spec=p.question.spec()))
     return records
+
+
+def offline_records(descs: list[EpisodeDescription], profile: TaskProfile, questions_per_episode: int,
+                    seed: int, workers: int = 1) -> list[VQARecord]:
+    """Synthesis and judging per episode, `workers` episodes at a time (each seeded by its episode
+    alone, so the records do not depend on `workers`)."""
+    args = [(d, profile, questions_per_episode, seed) for d in descs]
+    if workers <= 1 or len(descs) < 2:
+        return [r for a in args for r in _episode_records(*a)]
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(min(workers, len(descs)), mp_context=mp.get_context("fork")) as pool:
+        return [r for part in pool.map(_episode_records, *zip(*args), chunksize=4) for r in part]
 
 
 def summarize(records: list[VQARecord]) -> dict[str, Any]:
@@ -126,7 +142,7 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
     profile = profile_for(task)
     backend_info: dict[str, Any] = {}
     if spec.backend == "offline":
-        records = offline_records(descs, profile, spec.questions_per_episode, spec.seed)
+        records = offline_records(descs, profile, spec.questions_per_episode, spec.seed, spec.workers)
     else:
         backend = OpenAIBackend(spec.llm, spec.cache_dir, data=spec.data)
         records = backend.run(descs, profile, spec.questions_per_episode, spec.seed)
