@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Set up a fresh machine for halo-policy: Debian GL libraries for offscreen MuJoCo, a venv,
+# Set up a fresh machine for halo-policy: Debian GL libraries for offscreen MuJoCo (and Chromium for
+# the report check), a venv,
 # torch 2.13.0 first (the CPU wheel; anything else pulls a multi-GB CUDA build), then the package.
 # Idempotent: rerunning it on a set-up machine takes seconds.
 set -euo pipefail
@@ -10,10 +11,11 @@ for lib in libEGL.so.1 libEGL_mesa.so.0; do
   ldconfig -p | grep -q "$lib" || need_apt=1
 done
 [ -e /usr/lib/x86_64-linux-gnu/dri/swrast_dri.so ] || [ -e /usr/lib/aarch64-linux-gnu/dri/swrast_dri.so ] || need_apt=1
+command -v chromium >/dev/null || need_apt=1  # headless Chromium: `halo report --check` and its test
 if [ "$need_apt" = 1 ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri chromium >/dev/null
 fi
 
 PY=${PYTHON:-python3.11}

@@ -1,0 +1,176 @@
+"""Analysis tools on tiny data: the JS divergence, drift from the demonstrations' initial states,
+the toy k-versus-N study, retrieval views and Grad-CAM attribution."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from halo_policy import cli
+from halo_policy.analysis.drift import joint_histogram, js_divergence, marginal_histograms
+from halo_policy.analysis.toy import ToyConfig, curriculum_context, make_toy_batch, run_toy
+from halo_policy.data.collect import CollectionSpec, collect
+from halo_policy.eval import runner
+from tests.test_eval import StandInBackbone, make_run
+
+TASK = "RetrieveObject-v0"
+
+
+# --- the statistic -------------------------------------------------------------------------------
+def test_js_divergence_bounds_and_symmetry():
+    p, q = np.array([1.0, 3.0, 0.0, 0.0]), np.array([0.0, 1.0, 1.0, 2.0])
+    assert js_divergence(p, p) == 0.0
+    assert js_divergence([1, 0], [0, 1]) == pytest.approx(1.0)  # disjoint: the bound, in base 2
+    assert js_divergence(p, q) == pytest.approx(js_divergence(q, p))
+    m = 0.5 * (p / p.sum() + q / q.sum())
+    naive = 0.5 * sum(a * np.log2(a / b) for a, b in zip(p / p.sum(), m) if a > 0) + \
+        0.5 * sum(a * np.log2(a / b) for a, b in zip(q / q.sum(), m) if a > 0)
+    assert js_divergence(p, q) == pytest.approx(naive)
+    with pytest.raises(ValueError):
+        js_divergence([0, 0], [1, 0])
+
+
+def test_joint_histogram_cells():
+    actions = np.array([[-1.0, -1.0], [1.0, 1.0], [0.1, -0.1], [5.0, -5.0]])
+    h = joint_histogram(actions, bins=4)
+    assert h.shape == (16,) and h.sum() == 4
+    assert h[0] == 1 and h[15] == 1 and h[2 * 4 + 1] == 1 and h[3 * 4 + 0] == 1  # out of range: edge bins
+    marg = marginal_histograms(actions, bins=4)
+    assert marg.shape == (2, 4) and marg.sum(1).tolist() == [4, 4]
+
+
+# --- toy study -------------------------------------------------------------------------------------
+def test_toy_batch_hides_the_answer_among_distractors():
+    g = torch.Generator().manual_seed(0)
+    entries, answer, keys = make_toy_batch(5, 32, 3, 4, 2, g)
+    assert entries.shape == (5, 32, 1 + 4 + 2) and answer.shape == (5, 3)
+    for b in range(5):
+        assert sorted(torch.nonzero(entries[b, :, 0]).flatten().tolist()) == sorted(keys[b].tolist())
+        for bit, pos in enumerate(keys[b].tolist()):  # the key's signed one-hot spells its bit
+            assert entries[b, pos, 1 + bit] == 2 * answer[b, bit] - 1
+    cfg = ToyConfig(ks=(1,), contexts=(16, 256), bits=(1,), steps=10, curriculum_start=16)
+    assert [curriculum_context(cfg, 256, 1, s) for s in (0, 5, 9)] == [16, 256, 256]
+
+
+def test_toy_cli_trains_the_top_k_backbone(tmp_path, capsys):
+    out = tmp_path / "toy.json"
+    assert cli.main(["toy", "--k", "1,4", "--context", "16,32", "--bits", "1,2", "--steps", "150",
+                     "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "bits 1 (chance 0.500)" in printed and "8 cells in" in printed
+    result = json.loads(out.read_text())
+    assert result["kind"] == "halo.toy" and len(result["cells"]) == 8
+    assert {(c["k"], c["context"], c["bits"]) for c in result["cells"]} == \
+        {(k, n, b) for k in (1, 4) for n in (16, 32) for b in (1, 2)}
+    easy = [c for c in result["cells"] if c["bits"] == 1 and c["context"] == 16]
+    assert max(c["accuracy"] for c in easy) >= 0.9  # one bit among 16 entries is learned
+    assert all(0.0 <= c["accuracy"] <= 1.0 and c["steps"] <= 150 for c in result["cells"])
+    assert out.with_suffix(".png").stat().st_size > 1000
+
+
+def test_toy_config_refuses_bad_grids():
+    with pytest.raises(ValueError, match="ks"):
+        ToyConfig(ks=())
+    with pytest.raises(ValueError, match="bits"):
+        ToyConfig(bits=(8,), contexts=(4,))
+    assert run_toy.__doc__
+
+
+# --- drift, explain, attribution on a stand-in run --------------------------------------------------
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(CollectionSpec(TASK, "quick", episodes=2, out=out, seed=300), progress=False)
+    return out
+
+
+@pytest.fixture()
+def stand_in_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "load_backbone", lambda name, weights: StandInBackbone(16))
+    return make_run(tmp_path / "run", 16, 4, backbone="stand-in", train_seeds=(300, 302))
+
+
+def test_drift_from_the_demonstrations_initial_states(stand_in_run, demos, tmp_path, capsys):
+    out = tmp_path / "drift.json"
+    assert cli.main(["drift", "--run", str(stand_in_run), "--task", TASK, "--data", str(demos), "--episodes", "2",
+                     "--max-steps", "24", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert r["kind"] == "halo.drift" and r["num_episodes"] == 2 and f"{r['js_divergence']:.4f}" in printed
+    assert [e["seed"] for e in r["episodes"]] == [300, 301]
+    assert r["all_same_initial_state"] and all(e["same_initial_state"] for e in r["episodes"])
+    assert 0.0 < r["js_divergence"] <= 1.0 and len(r["js_per_dim"]) == 4
+    assert r["policy_actions"] == 48 and r["expert_actions"] == sum(e["expert_steps"] for e in r["episodes"])
+    assert (np.asarray(r["expert_histograms"]).sum(axis=1) == r["expert_actions"]).all()
+    assert r["expert_split_js"] is not None and 0.0 <= r["expert_split_js"] <= 1.0
+    assert out.with_suffix(".png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="HeatStove"):
+        from halo_policy.analysis.drift import drift
+
+        drift(stand_in_run, task="HeatStove-v0", data=demos, progress=False)
+
+
+def _reach(selected: set[int], window: int, n_local: int) -> set[int]:
+    """Entries whose value can reach the selected ones through the local layers."""
+    out = set()
+    for i in selected:
+        out |= set(range(max(0, i - n_local * (window - 1)), i + 1))
+    return out
+
+
+def test_explain_views_and_hard_gradient_attribution(stand_in_run, tmp_path, capsys):
+    out = tmp_path / "explain"
+    steps = 64  # 8 queries
+    assert cli.main(["explain", "--run", str(stand_in_run), "--task", TASK, "--seed", "5000", "--max-steps",
+                     str(steps), "--out", str(out), "--views", "3", "--attribution", "56"]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads((out / "explain.json").read_text())
+    assert r["kind"] == "halo.explain" and len(r["queries"]) == 8 and "Grad-CAM at step 56" in printed
+    E = r["entries_per_stride"]
+    for q in r["queries"]:
+        assert q["memory_entries"] == q["query"] * E
+        for layer in q["layers"]:
+            for head in layer["heads"]:
+                assert len(head) == min(2, q["memory_entries"])  # k = 2 of the visible entries
+                assert all(0 <= e["index"] < q["memory_entries"] for e in head)
+                assert all(0 < e["weight"] <= 1 for e in head)
+                assert all(e["step"] == (e["index"] // E) * 8 for e in head)
+    assert 1 <= len(r["views"]) <= 3 and all((out / v["png"]).is_file() for v in r["views"])
+    assert (out / r["timeline_png"]).is_file() and "<img" in (out / "explain.html").read_text()
+
+    a = r["attributions"][0]
+    assert a["step"] == 56 and a["matches_closed_loop"]  # the replay is the closed loop's computation
+    cams = np.asarray(a["cams"])
+    assert cams.shape == (8, 2, 2, 2) and (cams >= 0).all()  # frames x cameras x 2x2 token map
+    assert sum(a["frame_share"]) == pytest.approx(1.0, abs=1e-4)
+    # hard gradient: a past frame reaches the action only through a selected entry (or the query's
+    # local window), so frames outside that reach get exactly zero
+    q = r["queries"][7]
+    selected = {e["index"] for layer in q["layers"] for head in layer["heads"] for e in head}
+    window, n_local = 6, 1
+    reach = _reach(selected, window, n_local) | set(range(q["memory_entries"] - window, q["memory_entries"]))
+    for f in range(7):
+        cam_entries = {f * E, f * E + 1}
+        if not cam_entries & reach:
+            assert a["frame_share"][f] == 0.0, f
+    assert a["frame_share"][7] > 0  # the current view always counts
+
+
+def test_explain_refuses_a_policy_without_memory(tmp_path, monkeypatch):
+    from halo_policy.analysis.explain import explain
+    from halo_policy.models.policy import HaloPolicy
+    from halo_policy.train.checkpoint import LAST, read_config, save_weights, write_config
+
+    monkeypatch.setattr(runner, "load_backbone", lambda name, weights: StandInBackbone(16))
+    run = make_run(tmp_path / "run", 16, 4, backbone="stand-in")
+    config = read_config(run)
+    config["policy"] |= {"use_memory": False, "attention": "none", "policy": "no_memory"}
+    write_config(run, {k: v for k, v in config.items() if k != "format_version"})
+    from halo_policy.models.policy import PolicyConfig
+
+    save_weights(run / LAST, HaloPolicy(PolicyConfig(**config["policy"])))
+    with pytest.raises(ValueError, match="no memory"):
+        explain(run, seed=1)
