@@ -174,3 +174,4 @@ def test_explain_refuses_a_policy_without_memory(tmp_path, monkeypatch):
     save_weights(run / LAST, HaloPolicy(PolicyConfig(**config["policy"])))
     with pytest.raises(ValueError, match="no memory"):
         explain(run, seed=1)
+

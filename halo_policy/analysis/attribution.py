@@ -60,12 +60,12 @@ def hard_gradients(policy):
             del m.attend
 
 
-def replay_batch(inputs: list[dict], q: int, stride: int, horizon: int) -> dict[str, torch.Tensor]:
+def replay_batch(inputs: list[dict], q: int, stride: int, horizon: int, action_dim: int) -> dict[str, torch.Tensor]:
     """The parallel-pass batch of query `q` from the closed loop's per-query inputs (features
     (1, C, n, f), proprio, text, actions_since): memory frames 0..q-1, the query at frame q."""
     feats = torch.cat([inputs[i][K.FEATURES] for i in range(q + 1)])[None].float()  # (1, q+1, C, n, f)
     proprio = torch.cat([inputs[i][K.PROPRIO] for i in range(q + 1)])[None]  # (1, q+1, P)
-    A = inputs[1][K.ACTIONS_SINCE].shape[-1] if q >= 1 else 4
+    A = action_dim
     stride_actions = torch.zeros(1, q + 1, stride, A)
     for i in range(q):
         stride_actions[0, i] = inputs[i + 1][K.ACTIONS_SINCE][0]
@@ -84,7 +84,7 @@ def attribute(policy, inputs: list[dict], chunks: list[torch.Tensor], q: int, ta
     c = policy.config
     if target != "norm" and not (str(target).isdigit() and int(target) < c.action_dim):
         raise ValueError(f"attribution target must be 'norm' or an action dim 0..{c.action_dim - 1}, got {target!r}")
-    batch = replay_batch(inputs, q, c.stride, c.horizon)
+    batch = replay_batch(inputs, q, c.stride, c.horizon, c.action_dim)
     feats = batch[K.FEATURES].clone().requires_grad_(True)
     batch[K.FEATURES] = feats
     batch[K.QUERY_FEATURES] = feats[:, q:q + 1]  # the current view, the same tensor: its gradient lands there

@@ -167,21 +167,44 @@ def train_cell(cfg: ToyConfig, k: int, context: int, bits: int) -> dict[str, Any
             "chance": 2.0 ** -bits, "final_loss": float(np.mean(losses[-20:])), "steps": len(losses), "train_s": train_s}
 
 
-def run_toy(cfg: ToyConfig, progress: bool = True, say=print) -> dict[str, Any]:
-    """Every cell of the grid; returns {"kind", "config", "cells", "wall_s"}."""
-    threads = torch.get_num_threads()
+def _cell_job(args) -> dict[str, Any]:
+    cfg, k, n, b = args
+    torch.set_num_threads(1)
+    return train_cell(cfg, k, n, b)
+
+
+def run_toy(cfg: ToyConfig, progress: bool = True, say=print, workers: int = 1) -> dict[str, Any]:
+    """Every cell of the grid (each seeded by its coordinates, so `workers` processes give the same
+    numbers as one); returns {"kind", "config", "cells", "wall_s"}."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     t0 = time.perf_counter()
-    cells = []
     grid = [(b, n, k) for b in cfg.bits for n in cfg.contexts for k in cfg.ks]
-    try:
-        for i, (b, n, k) in enumerate(grid):
-            cell = train_cell(cfg, k, n, b)
-            cells.append(cell)
-            if progress:
-                say(f"[{i + 1}/{len(grid)}] bits {b:>2}  N {n:>5}  k {k:>3}: accuracy {cell['accuracy']:.3f} "
-                    f"(bits right {cell['bit_accuracy']:.3f}, {cell['train_s']:.1f} s)")
-    finally:
-        torch.set_num_threads(threads)
+    jobs = [(cfg, k, n, b) for b, n, k in grid]
+    cells = []
+
+    def report(i, cell):
+        if progress:
+            say(f"[{i + 1}/{len(grid)}] bits {cell['bits']:>2}  N {cell['context']:>5}  k {cell['k']:>3}: accuracy "
+                f"{cell['accuracy']:.3f} (bits right {cell['bit_accuracy']:.3f}, {cell['steps']} updates, "
+                f"{cell['train_s']:.1f} s)")
+
+    if workers == 1:
+        threads = torch.get_num_threads()
+        try:
+            for i, job in enumerate(jobs):
+                cells.append(_cell_job(job))
+                report(i, cells[-1])
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            for i, cell in enumerate(pool.map(_cell_job, jobs)):
+                cells.append(cell)
+                report(i, cell)
     return {"kind": KIND, "config": asdict(cfg), "cells": cells, "wall_s": time.perf_counter() - t0}
 
 
