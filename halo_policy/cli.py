@@ -25,12 +25,16 @@ def _cmd_collect(args) -> dict:
 
     spec = CollectionSpec(task=args.task, preset=args.preset, episodes=args.episodes, out=Path(args.out),
                           seed=args.seed, workers=args.workers, video=args.video, image_size=args.image_size,
-                          frame_every=args.frame_every)
+                          frame_every=args.frame_every, spurious=args.spurious)
     summary = collect(spec, progress=not args.no_progress)
     print(f"{args.task}: {summary['episodes']} episodes in {args.out} "
           f"({summary['collected_now']} collected now, {summary['resumed_from']} already there)")
     print(f"expert_success_rate    {summary['expert_success_rate']:.3f}")
     print(f"reactive_success_rate  {summary['reactive_success_rate']:.3f}  (the expert guessing instead of remembering)")
+    if "spurious_agreement" in summary:
+        agree = summary["spurious_agreement"]
+        print(f"spurious_agreement     {'n/a' if agree is None else format(agree, '.3f')}  "
+              f"(episodes whose spurious cue agrees with the hidden variable; asked for {args.spurious})")
     return summary
 
 
@@ -148,7 +152,8 @@ def _cmd_eval(args) -> None:
 
     result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
                       video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
-                      progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble)
+                      progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
+                      stress=args.stress)
     print(format_eval(result))
     _write_json(args.out, result)
     print(f"written to {args.out}")
@@ -337,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, default=1)
     c.add_argument("--image-size", type=int, default=64, choices=(64, 96))
+    c.add_argument("--spurious", type=float, nargs="?", const=0.9, default=0.0, metavar="P",
+                   help="training split with a spurious cue agreeing with the hidden variable with probability "
+                        "P (0.9 when given alone; docs/conditions.md)")
     c.add_argument("--frame-every", type=int, default=8,
                    help="keep frames every N steps (8, the memory stride; 1 also trains queries between strides)")
     c.add_argument("--video", action="store_true", help="also write an MP4 of both cameras per episode")
@@ -433,6 +441,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the last epoch's weights (default) or the best validation l1's")
     ev.add_argument("--ensemble", type=float, default=None, metavar="DECAY",
                     help="blend the overlapping action chunks, weight exp(-DECAY * age in queries)")
+    ev.add_argument("--stress", default="", metavar="NAME=VALUE,...",
+                    help="drift stressors: action_noise, push_prob, push_speed, obs_noise, lighting "
+                         "(docs/conditions.md), e.g. action_noise=0.1,push_prob=0.01")
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)

@@ -126,3 +126,20 @@ def test_resume_over_a_corrupted_episode_names_it(dataset, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and bad.name in err
     assert DatasetStore(copy).existing_indices() == [0, 1, 2]  # nothing removed
+
+
+def test_spurious_split_is_measured_and_kept_apart(tmp_path, capsys):
+    """HeatStove's cue (the stove goes on after the shortest delay) needs the expert to act: the
+    agreement is measured from the stored events. A directory of one split refuses the other."""
+    out = tmp_path / "heat"
+    summary = collect(CollectionSpec("HeatStove-v0", "quick", episodes=3, out=out, spurious=1.0), progress=False)
+    assert summary["spurious_agreement"] == 1.0 and summary["expert_success_rate"] == 1.0
+    assert DatasetStore(out).read_manifest()["spurious"] == 1.0
+    clean = collect(CollectionSpec("HeatStove-v0", "quick", episodes=3, out=tmp_path / "clean", seed=40),
+                    progress=False)
+    assert "spurious_agreement" not in clean
+    from halo_policy.data.collect import spurious_agreement_rate
+
+    assert spurious_agreement_rate(tmp_path / "clean") < 1.0  # delays drawn from the whole range
+    assert main(["collect", "--task", "HeatStove-v0", "--episodes", "3", "--out", str(out)]) == 2
+    assert "spurious" in capsys.readouterr().err

@@ -139,3 +139,32 @@ def test_demonstration_runs_past_success_to_the_end_of_the_script(task, episodes
     assert ep.success and first_success is not None
     # the expert's release and retreat after the first successful step are recorded too
     assert first_success < len(ep.actions) - 3, (first_success, len(ep.actions))
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_spurious_split_agrees_in_training_and_not_in_evaluation(task):
+    """With --spurious P the cue agrees with the hidden variable in about P of the episodes; the
+    evaluation config (no spurious option) draws it independently; the expert still succeeds."""
+    from halo_policy.envs.stressors import Stressors  # noqa: F401  (imported with the envs)
+
+    def agreement(env, seeds):
+        out = []
+        for s in seeds:
+            env.reset(seed=s)
+            positions = {n: env.body_pos(n) for n in env.task.annotated_objects()}
+            out.append(env.task.spurious_agreement(positions))
+        return [a for a in out if a is not None]
+
+    seeds = range(2000, 2040)
+    spurious = make_env(task, "quick", render_every=10**9, spurious=0.9)
+    trained = agreement(spurious, seeds) if task != "HeatStove-v0" else None
+    wins = [run_expert(spurious, s)["success"] for s in range(2000, 2004)]
+    spurious.close()
+    assert sum(wins) >= 3
+    clean = make_env(task, "quick", render_every=10**9)
+    evaluated = agreement(clean, seeds) if task != "HeatStove-v0" else None
+    clean.close()
+    if task == "HeatStove-v0":
+        return  # its cue (when the stove went on) exists only after the expert acted: see test_collect
+    assert len(trained) >= 30 and abs(np.mean(trained) - 0.9) < 0.12, np.mean(trained)
+    assert np.mean(evaluated) < 0.6, np.mean(evaluated)  # chance (1/K, or 0 for StoreNObjects)

@@ -35,12 +35,13 @@ class CollectionSpec:
     video: bool = False
     image_size: int = 64
     frame_every: int = FRAME_EVERY
+    spurious: float = 0.0  # > 0: the training split with a spurious cue (docs/conditions.md)
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config
 
         get_spec(self.task)  # unknown task ids raise with the list of known ones
-        resolve_config(self.task, self.preset)  # unknown presets raise
+        resolve_config(self.task, self.preset, **self.env_options())  # unknown presets, bad values raise
         for name in ("episodes", "workers", "frame_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -52,26 +53,29 @@ class CollectionSpec:
     def identity(self) -> dict[str, Any]:
         """What a directory must agree on to be resumed or extended."""
         return {"task": self.task, "preset": self.preset, "seed": self.seed, "image_size": self.image_size,
-                "frame_every": self.frame_every}
+                "frame_every": self.frame_every, "spurious": self.spurious}
+
+    def env_options(self) -> dict[str, Any]:
+        return {"spurious": self.spurious} if self.spurious else {}
 
 
 # --- worker side (one env per process, reused across episodes) --------------------------------
 _ENVS: dict[tuple, Any] = {}
 
 
-def _env(task: str, preset: str, image_size: int, render_every: int):
+def _env(task: str, preset: str, image_size: int, render_every: int, options: dict | None = None):
     from halo_policy.envs.registry import make_env
 
-    key = (task, preset, image_size, render_every)
+    key = (task, preset, image_size, render_every, tuple(sorted((options or {}).items())))
     if key not in _ENVS:
-        _ENVS[key] = make_env(task, preset, image_size=image_size, render_every=render_every)
+        _ENVS[key] = make_env(task, preset, image_size=image_size, render_every=render_every, **(options or {}))
     return _ENVS[key]
 
 
 def _record_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     from halo_policy.envs.rollout import record_expert_episode
 
-    env = _env(spec.task, spec.preset, spec.image_size, spec.frame_every)
+    env = _env(spec.task, spec.preset, spec.image_size, spec.frame_every, spec.env_options())
     ep = record_expert_episode(spec.task, spec.seed + index, spec.preset, frame_every=spec.frame_every, env=env)
     store = DatasetStore(spec.out)
     path = store.write_episode(index, ep)
@@ -87,7 +91,7 @@ def _guess_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     """The guessing expert on seed `seed + index`, no frames kept (rendering only at reset)."""
     from halo_policy.envs.rollout import run_expert
 
-    env = _env(spec.task, spec.preset, spec.image_size, 10**9)
+    env = _env(spec.task, spec.preset, spec.image_size, 10**9, spec.env_options())
     return run_expert(env, spec.seed + index, reactive=True)
 
 
@@ -128,9 +132,26 @@ def collect(spec: CollectionSpec, progress: bool = True) -> dict[str, Any]:
         "reactive_success_rate": float(np.mean([g["success"] for g in guesses])),
         "reactive_decision_accuracy": _mean_known([g["decision_correct"] for g in guesses]),
     }
+    if spec.spurious:
+        summary["spurious_agreement"] = spurious_agreement_rate(spec.out)
     store.write_manifest(store.read_manifest() | summary |
                          {"reactive_results": {str(i): g for i, g in guesses_done.items()}})
     return summary | {"collected_now": len(todo), "resumed_from": len(done)}
+
+
+def spurious_agreement_rate(data_dir) -> float | None:
+    """Share of a dataset's episodes whose spurious cue agrees with the hidden variable, measured
+    from what each episode stored (`Task.spurious_agreement`); None if no episode has the cue."""
+    from halo_policy.envs.registry import replay_task
+
+    store = DatasetStore(data_dir)
+    agree = []
+    for i in store.existing_indices():
+        with store.open_episode(i) as ep:
+            task = replay_task(ep.task, ep.preset, ep.hidden, ep.events)
+            first = ep.read("object_positions")[0]
+            agree.append(task.spurious_agreement(dict(zip(ep.object_names, first))))
+    return _mean_known(agree)
 
 
 def _mean_known(values) -> float | None:

@@ -101,6 +101,12 @@ class Task(ABC):
         """Steps of the events called `name` that had happened by control step `step`."""
         return [e.step for e in self.events if e.name == name and e.step <= step]
 
+    def spurious_agreement(self, positions: dict[str, np.ndarray]) -> bool | None:
+        """Whether this episode's spurious cue agrees with its hidden variable (docs/conditions.md),
+        from `hidden`, `events`, `config` and the annotated objects' `positions` at step 0, so that
+        stored episodes and the live env give the same answer; None where the cue is absent."""
+        return None
+
     # --- failure taxonomy (docs/failures.md) ---------------------------------------------------
     memory_failure = "wrong remembered value"  # what a wrong decision means in this task
 

@@ -48,6 +48,7 @@ class EvalSpec:
     video_dir: str | None = None
     weights: str = "last"  # the run's last weights, or "best" (best validation l1)
     ensemble: float | None = None  # chunk ensembling decay (ClosedLoopAgent); None executes the newest chunk
+    stress: str = ""  # drift stressors, "name=value,..." (envs/stressors.py); "" for none
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -61,8 +62,12 @@ def load_backbone(name: str, weights: str | None):
 def make_eval_env(spec: EvalSpec, stride: int):
     from halo_policy.envs.registry import make_env
 
+    from halo_policy.envs.stressors import StressedEnv, Stressors
+
     overrides = {} if spec.max_steps is None else {"max_steps": spec.max_steps}
-    return make_env(spec.task, spec.preset, image_size=spec.image_size, render_every=stride, **overrides)
+    env = make_env(spec.task, spec.preset, image_size=spec.image_size, render_every=stride, **overrides)
+    stressors = Stressors.parse(spec.stress)
+    return StressedEnv(env, stressors) if stressors.active else env
 
 
 def _data_config(config: dict, run_dir) -> dict:
@@ -290,10 +295,11 @@ def weights_file(which: str) -> str:
 
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
              video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last",
-             ensemble: float | None = None) -> dict[str, Any]:
+             ensemble: float | None = None, stress: str = "") -> dict[str, Any]:
     """Evaluate the run's weights (`weights`: "last", the default, or "best" validation l1; in our
     runs the validation l1 stopped improving long before the closed loop did) in closed loop on
-    `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks (`ClosedLoopAgent`).
+    `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks (`ClosedLoopAgent`); `stress`
+    applies drift stressors ("action_noise=0.1,push_prob=0.01", `halo_policy.envs.stressors`).
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
     [first, last + 1) like config["data"]["train_seeds"], ...), the `summarize` fields
@@ -310,6 +316,9 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
             raise ValueError(f"{name} must be >= 1, got {value}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    from halo_policy.envs.stressors import Stressors
+
+    stressors = Stressors.parse(stress)  # a bad stressor fails here, not in a worker
     base = DEFAULT_SEED if seed is None else int(seed)
     if base < 0:
         raise ValueError(f"seed must be >= 0, got {base}")
@@ -332,7 +341,8 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
                     backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
-                    video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble)
+                    video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble,
+                    stress=stress)
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
 
@@ -387,6 +397,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         "attention": policy_cfg.get("attention"),
         "weights": weights,
         "ensemble": ensemble,
+        "stress": stressors.to_dict() if stressors.active else None,
         "backbone": backbone_id,
         "image_size": spec.image_size,
         "stride": stride,

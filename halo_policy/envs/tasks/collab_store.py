@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import MAX_DELTA, SETPOINT_LEAD, Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import check_positive, check_ranges
+from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
 
 PURPLE, GREEN, BIN_RGBA = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1), (0.45, 0.32, 0.22, 1)
 BIN_HALF, WALL_H = 0.095, 0.145  # inner half width; walls tall enough to hide the contents from the front
@@ -34,9 +34,13 @@ class CollabStoreConfig:
     partner_pause: tuple[int, int] = (0, 4)  # steps the partner rests after each block
     robot_wait: tuple[int, int] = (0, 4)  # steps the robot idles after the partner has gone
     max_steps: int = 800
+    # training split with a spurious cue: with this probability the green block starts in pile cell
+    # number P (the partner's count), elsewhere otherwise (docs/conditions.md); 0: a random cell
+    spurious: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "max_steps")
+        check_probability(self, "spurious")
         if not 2 <= self.total <= 3:
             raise ValueError(f"total must be 2 or 3 (the bin holds six blocks), got {self.total}")
         if not self.total - 1 <= self.pile_size[0] <= self.pile_size[1] <= MAX_PILE:
@@ -83,6 +87,10 @@ class CollabStore(Task):
             env.set_free_body(f"pblock{i}", (SUPPLY_X + rng.uniform(-0.02, 0.02), SUPPLY_Y[i], sc.CUBE_HALF))
         n = int(rng.integers(c.pile_size[0], c.pile_size[1] + 1))
         cells = rng.permutation(len(PILE_CELLS))[: n + 1]
+        if c.spurious:  # the green block (last) goes to cell P - 1, or away from it
+            agree = rng.random() < c.spurious
+            rest = [k for k in rng.permutation(len(PILE_CELLS)) if k != P - 1]
+            cells = np.array(rest[:n] + [P - 1]) if agree else np.array(rest[: n + 1])
         self.pile = [f"rblock{j}" for j in range(n)]
         self.purples = [f"pblock{i}" for i in range(c.total)] + self.pile
         for k, body in enumerate(self.pile + ["green"]):
@@ -189,6 +197,11 @@ class CollabStore(Task):
 
     def memory_failure_pending(self) -> bool:
         return self.purple_in_bin() > self.config.total  # kept storing past the total
+
+    def spurious_agreement(self, positions) -> bool | None:
+        g = positions["green"][:2]
+        cell = int(np.argmin([np.hypot(g[0] - x, g[1] - y) for x, y in PILE_CELLS]))
+        return cell == self.hidden["partner_blocks"] - 1
 
     def cue_visible(self, pixels) -> bool:
         # how many are in: the partner's blocks seen (carried, or stored and seen from above), or

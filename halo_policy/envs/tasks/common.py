@@ -16,6 +16,13 @@ def check_positive(config, *names: str) -> None:
             raise ValueError(f"{type(config).__name__}.{name} must be positive, got {value!r}")
 
 
+def check_probability(config, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{name} must be a probability in [0, 1], got {value}")
+
+
 def one_hot(index: int, size: int = 4) -> np.ndarray:
     """Oracle features of a categorical hidden variable (at most `size` options)."""
     out = np.zeros(size, np.float32)

@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import MAX_DELTA, Task
 from halo_policy.envs.experts import CLOSED, ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import check_positive, check_ranges
+from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
 
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
@@ -19,6 +19,7 @@ PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed be
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
 PUSH_LEAD = 3  # control steps from starting the push to the press registering (measured)
+EARLY_ON_SLACK = 30  # steps from the end of the shortest start delay within which an early on press lands
 TYPICAL_PRESS_STEPS = 18  # from the end of the start delay to the on press registering (median, measured)
 
 
@@ -29,9 +30,13 @@ class HeatStoveConfig:
     start_delay: tuple[int, int] = (10, 60)  # steps the robot wanders before turning the stove on
     tolerance: int = 4  # the heating may be off by this many steps
     max_steps: int = 320
+    # training split with a spurious cue: with this probability the expert turns the stove on after
+    # the shortest start delay, so the clock alone tells when to turn it off (docs/conditions.md)
+    spurious: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "minute_steps", "tolerance", "max_steps")
+        check_probability(self, "spurious")
         if not self.durations or any(int(d) <= 0 for d in self.durations):
             raise ValueError(f"durations must be positive minutes, got {self.durations}")
         check_ranges(self, "start_delay")
@@ -68,6 +73,8 @@ class HeatStove(Task):
         env.set_rgba("burner", OFF_RGBA)
         T = int(c.durations[int(rng.integers(len(c.durations)))])
         self.hidden = {"duration_minutes": T, "on_step": None}
+        if c.spurious:  # drawn here, from the task's stream; read by the expert
+            self.hidden["early_start"] = bool(rng.random() < c.spurious)
         self.is_on, self.is_down, self.off_step = False, False, None
 
     def instruction(self) -> str:
@@ -123,6 +130,10 @@ class HeatStove(Task):
         return [("stove on (first press)", self.hidden["on_step"] is not None),
                 ("stove off (second press)", self.off_step is not None)]
 
+    def spurious_agreement(self, positions) -> bool | None:
+        on = self.events_before("stove_on", 10**9)  # on within the press time of the shortest delay
+        return bool(on) and on[0] <= self.config.start_delay[0] + EARLY_ON_SLACK
+
     def memory_failure_pending(self) -> bool:
         on = self.hidden["on_step"]  # still on when the heating should long be over
         return on is not None and self.env.step_count - on > self.heat_steps + self.config.tolerance
@@ -148,7 +159,8 @@ class HeatStoveExpert(ScriptedExpert):
     def script(self):
         task = self.task
         yield from self.hold(2)
-        yield from self.wander(self.rng.integers(task.config.start_delay[0], task.config.start_delay[1] + 1))
+        lo, hi = task.config.start_delay
+        yield from self.wander(lo if task.hidden.get("early_start") else self.rng.integers(lo, hi + 1))
         while not task.is_on:  # the on press (again, in the rare case it did not register)
             yield from self.push()
         if not self.reactive:

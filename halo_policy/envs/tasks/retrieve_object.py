@@ -10,7 +10,8 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc, one_hot
+from halo_policy.envs.tasks.common import (DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges,
+                                           in_disc, one_hot)
 
 TARGET_RGBA = (0.85, 0.1, 0.1, 1)
 COVER_HALF, COVER_HEIGHT, KNOB_HALF = 0.036, 0.07, 0.015
@@ -19,6 +20,7 @@ KNOB_GRASP_Z = COVER_HEIGHT + 0.087 - sc.GRASP_Z_ABOVE
 RAISED_Z = 0.10  # covers hover this high while the target is shown
 SLOT_Y, ASIDE_DY = 0.06, 0.13
 GOAL_XY, GOAL_RADIUS = (0.0, -0.16), 0.05
+CORNER_X, CORNER_Y = 0.26, -0.2  # where distractors not under a cover lie
 
 
 @dataclass(frozen=True)
@@ -29,9 +31,13 @@ class RetrieveObjectConfig:
     delay_steps: tuple[int, int] = (20, 40)  # time between hiding and retrieving, drawn per episode
     max_distractors: int = 2
     max_steps: int = 260
+    # training split with a spurious cue: distractor 0 lies in the front corner on the target's side
+    # with this probability, on the other side otherwise (docs/conditions.md); 0: the usual layout
+    spurious: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "num_slots", "show_steps", "lower_steps", "max_steps")
+        check_probability(self, "spurious")
         if not 2 <= self.num_slots <= 4:
             raise ValueError(f"num_slots must be between 2 and 4, got {self.num_slots}")
         check_ranges(self, "delay_steps")
@@ -78,11 +84,11 @@ class RetrieveObject(Task):
         free_slots = [i for i in range(K) if i != slot]
         rng.shuffle(free_slots)
         n = int(rng.integers(0, self.config.max_distractors + 1))
-        corners = [(-0.26, -0.2), (0.26, -0.2)]
+        corners = [(-CORNER_X, CORNER_Y), (CORNER_X, CORNER_Y)]
         for j in range(self.config.max_distractors):
             colour = DISTRACTOR_COLOURS[int(rng.integers(len(DISTRACTOR_COLOURS)))]
             env.set_rgba(f"distractor{j}", colour)
-            if j >= n:
+            if j >= n or (self.config.spurious and j > 0):  # the spurious split keeps the corners for distractor 0
                 env.park(f"distractor{j}", slot=j)
             elif free_slots and rng.random() < 0.5:
                 env.set_free_body(f"distractor{j}", (self.slot_x[free_slots.pop()], SLOT_Y, sc.CUBE_HALF))
@@ -90,6 +96,10 @@ class RetrieveObject(Task):
                 x, y = corners[j % 2]
                 env.set_free_body(f"distractor{j}", (x + rng.uniform(-0.03, 0.03), y + rng.uniform(-0.03, 0.03),
                                                      sc.CUBE_HALF))
+        if self.config.spurious:
+            side = np.sign(self.slot_x[slot]) * (1 if rng.random() < self.config.spurious else -1)
+            x, y = CORNER_X * side + rng.uniform(-0.03, 0.03), CORNER_Y + rng.uniform(-0.03, 0.03)
+            env.set_free_body("distractor0", (x, y, sc.CUBE_HALF))
         self.lower_end = self.config.show_steps + self.config.lower_steps
         self.lifted: int | None = None
         self.uncovered = self.target_lifted = self.target_at_goal = False  # milestones after the lift
@@ -130,6 +140,11 @@ class RetrieveObject(Task):
 
     def oracle_features(self, step: int) -> np.ndarray:
         return one_hot(self.hidden["target_slot"])
+
+    def spurious_agreement(self, positions) -> bool | None:
+        d, x = positions["distractor0"], self.slot_x[self.hidden["target_slot"]]
+        in_corner = abs(abs(d[0]) - CORNER_X) < 0.05 and abs(d[1] - CORNER_Y) < 0.05 and d[2] < 0.05
+        return bool(np.sign(d[0]) == np.sign(x)) if in_corner and x != 0 else None
 
     def milestones(self) -> list[tuple[str, bool]]:
         return [("cover lift", self.lifted is not None), ("cover set aside", self.uncovered),

@@ -10,7 +10,8 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges, in_disc, one_hot
+from halo_policy.envs.tasks.common import (DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges,
+                                           in_disc, one_hot)
 
 BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
 PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
@@ -28,9 +29,13 @@ class ReturnToContainerConfig:
     hold_steps: tuple[int, int] = (3, 8)  # robot still at the start, drawn per episode
     delay_steps: tuple[int, int] = (20, 40)  # wandering while the block sits in the sink
     max_steps: int = 260
+    # training split with a spurious cue: the source plate is the leftmost one with this probability,
+    # another plate otherwise (docs/conditions.md); 0: the plate is drawn independently of the layout
+    spurious: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "num_plates", "max_steps")
+        check_probability(self, "spurious")
         if not 2 <= self.num_plates <= 4:
             raise ValueError(f"num_plates must be between 2 and 4, got {self.num_plates}")
         check_ranges(self, "hold_steps", "delay_steps")
@@ -72,6 +77,10 @@ class ReturnToContainer(Task):
         self.sink_xy = np.asarray(SINK_XY) + rng.uniform(-1, 1, 2) * (0.05, 0.015)
         env.model.body_pos[env.model.body("sink").id] = (*self.sink_xy, 0)
         source = int(rng.integers(K))
+        if self.config.spurious:
+            leftmost = int(np.argmin(self.plate_xy[:, 0]))
+            others = [i for i in range(K) if i != leftmost]
+            source = leftmost if rng.random() < self.config.spurious else int(others[rng.integers(len(others))])
         self.hidden = {"source_plate": source, "num_plates": K}
         start = self.plate_xy[source] + rng.uniform(-0.012, 0.012, 2)
         yaw = rng.uniform(-0.3, 0.3)
@@ -120,6 +129,10 @@ class ReturnToContainer(Task):
 
     def oracle_features(self, step: int) -> np.ndarray:
         return one_hot(self.hidden["source_plate"])
+
+    def spurious_agreement(self, positions) -> bool | None:
+        xs = [positions[f"plate{i}"][0] for i in range(self.hidden["num_plates"])]
+        return bool(int(np.argmin(xs)) == self.hidden["source_plate"])
 
     def milestones(self) -> list[tuple[str, bool]]:
         names = ("block grasp on the plate", "block placed in the sink", "block grasp in the sink",

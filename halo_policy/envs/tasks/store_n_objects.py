@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import OPEN, ScriptedExpert, Skill
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_ranges
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges
 
 BIN_XY, BIN_HALF, BIN_WALL_H, BIN_FLOOR_Z = (0.19, 0.2), 0.075, 0.10, 0.004
 BIN_RGBA = (0.42, 0.42, 0.46, 1)
@@ -35,9 +35,13 @@ class StoreNObjectsConfig:
     gap_steps: tuple[int, int] = (2, 8)  # wandering after each stored block, before deciding
     target_steps: int = 0  # if > 0, gaps are stretched so the expert's episode lasts about this long
     max_steps: int = 600
+    # training split with a spurious cue: with this probability there is no extra block, so the table
+    # is empty exactly when N are stored (docs/conditions.md); 0: always 1-2 extra blocks
+    spurious: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "max_steps")
+        check_probability(self, "spurious")
         if not self.num_to_store or min(self.num_to_store) < 1:
             raise ValueError(f"num_to_store must be a non-empty tuple of counts >= 1, got {self.num_to_store}")
         if not self.extra_objects or min(self.extra_objects) < 1:
@@ -80,6 +84,8 @@ class StoreNObjects(Task):
         env, c = self.env, self.config
         N = int(rng.choice(c.num_to_store))
         M = N + int(rng.choice(c.extra_objects))
+        if c.spurious and rng.random() < c.spurious:
+            M = N
         self.hidden = {"num_objects": M, "num_to_store": N}
         self.bin_xy = np.asarray(BIN_XY) + rng.uniform(-1, 1, 2) * (0.03, 0.01)
         env.model.body_pos[env.model.body("bin").id] = (*self.bin_xy, 0)
@@ -153,6 +159,9 @@ class StoreNObjects(Task):
 
     def memory_failure_pending(self) -> bool:
         return sum(self.in_bin(n) for n in self.cubes) > self.hidden["num_to_store"]  # kept storing
+
+    def spurious_agreement(self, positions) -> bool | None:
+        return self.hidden["num_objects"] == self.hidden["num_to_store"]
 
     def cue_visible(self, pixels) -> bool:
         # how many are stored: seen only while some block inside the bin is in view
