@@ -42,7 +42,7 @@ def results_dir(tmp_path_factory):
     write_json(d / "bench" / "results.json", {"records": [
         {"task": "RetrieveObject-v0", "policy": p, "seed": s, "success_rate": 0.5, "ci95": [0.2, 0.8],
          "memory_failure_rate": 0.2, "manipulation_failure_rate": 0.3} for p in ("halo", "standard_transformer")
-        for s in (0, 1)]})
+        for s in (0, 1)] + [{"task": "RetrieveObject-v0", "policy": "lstm", "seed": 0, "error": "RuntimeError: boom"}]})
     (d / "bench" / "results.md").write_text("| task | policy | success |\n|---|---|---|\n| Retrieve | halo | 0.50 |\n")
     drift = {"kind": "halo.drift", "task": "RetrieveObject-v0", "policy": "halo", "attention": "topk", "k": 8,
              "num_episodes": 2, "js_divergence": 0.11, "js_per_dim": [0.01, 0.02, 0.03, 0.0], "expert_split_js": 0.04,
@@ -82,6 +82,7 @@ def test_report_collects_every_kind(results_dir, capsys):
                  "Training", "Rollout videos", "standard_transformer", "0.110", "SfSxSf"):
         assert text in page, text
     assert "<video" in page and "bench/results.md" in page and "memory: wrong cover" in page
+    assert "RuntimeError: boom" in page  # a failed bench cell is shown, not a reason to skip the table
     assert str(results_dir) not in page.split("<h1>")[1].split("</h1>", 1)[1]  # links are relative
 
 

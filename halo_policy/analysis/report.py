@@ -44,7 +44,9 @@ def _is_job(d) -> bool:
 
 def _bench_records(d) -> list[dict] | None:
     rows = d if isinstance(d, list) else (d.get("records") or d.get("results") if isinstance(d, dict) else None)
-    if isinstance(rows, list) and rows and all(isinstance(r, dict) and "success_rate" in r for r in rows):
+    # `halo bench` records: one per cell, a failed cell carries "error" instead of the results
+    if isinstance(rows, list) and rows and all(isinstance(r, dict) and ("success_rate" in r or "error" in r)
+                                               for r in rows) and any("success_rate" in r for r in rows):
         return rows
     return None
 
@@ -138,9 +140,12 @@ def build_report(directory, out=None) -> dict[str, Any]:
     for p, d in jsons.get("bench", []):
         recs = _bench_records(d)
         keys = [k for k in ("task", "policy", "seed", "success_rate", "ci95", "memory_failure_rate",
-                            "manipulation_failure_rate", "decision_accuracy", "num_episodes")
+                            "manipulation_failure_rate", "decision_accuracy", "num_episodes", "error")
                 if any(k in r for r in recs)]
         body += f"<h3>{_e(rel_name(p))}</h3>" + _table(keys, [[r.get(k) for k in keys] for r in recs])
+        png = p.with_suffix(".png")
+        if png.is_file():
+            body += page.img(png, rel_name(png))
     for p in files:
         if p.name == "results.md":
             body += f"<h3>{_e(rel_name(p))}</h3><pre>{_e(p.read_text(errors='replace'))}</pre>"

@@ -243,7 +243,7 @@ def plot_toy(result: dict[str, Any], path: Path) -> Path:
     nb = len(cfg["bits"])
     fig, axes = plt.subplots(1, nb, figsize=(2.2 + 2.4 * nb, 3.0), squeeze=False)
     im = None
-    for ax, b in zip(axes[0], cfg["bits"]):
+    for col, (ax, b) in enumerate(zip(axes[0], cfg["bits"])):
         grid = accuracy_grid(result, b)
         im = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
         for (i, j), v in np.ndenumerate(grid):
@@ -251,12 +251,12 @@ def plot_toy(result: dict[str, Any], path: Path) -> Path:
                 ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7,
                         color="black" if v > 0.6 else "white")
         ax.set_xticks(range(len(cfg["ks"])), [str(k) for k in cfg["ks"]])
-        ax.set_yticks(range(len(cfg["contexts"])), [str(n) for n in cfg["contexts"]])
+        ax.set_yticks(range(len(cfg["contexts"])), [str(n) for n in cfg["contexts"]] if col == 0 else [])
         ax.set_xlabel("k")
         ax.set_title(f"{b} bit{'s' if b > 1 else ''} (chance {2.0 ** -b:.2g})", fontsize=9)
     axes[0][0].set_ylabel("context N")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="accuracy")
-    fig.suptitle(f"toy retrieval: top-k memory transformer, {cfg['steps']} updates per cell", fontsize=9)
+    fig.suptitle(f"toy retrieval: top-k memory transformer, {cfg['steps']} updates per cell at most", fontsize=9, y=1.03)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
