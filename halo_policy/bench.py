@@ -6,9 +6,14 @@ failure is recorded with its error and the rest go on. Cells run `jobs` at a tim
 process with one torch thread (on 2 cores, two 1-thread trainings side by side ran as fast each as
 one 2-thread training alone).
 
-Writes OUT/results.json (one record per cell), OUT/results.md (Table I: methods x tasks with their
-memory type, the average and the failure shares; Table III: the retrieval ablations) and
-OUT/results.png (success per task and policy with 95% intervals).
+Conditions (docs/conditions.md): `clean` trains on the usual demonstrations and evaluates as usual;
+`stressed` evaluates the same runs under the drift stressors `DEFAULT_STRESS`; `spurious` trains
+on a split whose spurious cue agrees with the hidden variable in 90% of the demonstrations and
+evaluates on the usual seeds, where the cue is independent of it.
+
+Writes OUT/results.json (one record per cell and condition), OUT/results.md (per condition, Table
+I: methods x tasks with their memory type, the average and the failure shares; Table III: the
+retrieval ablations) and OUT/results.png (success per task and policy with 95% intervals).
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ BENCH_PRESETS = {
 DEFAULT_POLICIES = ("halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle")
 # Table III: retrieval in place of top-k, and HALO with other options (NAME:key=value)
 ABLATION_POLICIES = ("window", "strided", "hierarchical", "gated")
+CONDITIONS = ("clean", "spurious", "stressed")
+SPURIOUS_P = 0.9
 EVAL_SECONDS_PER_EPISODE = 2.0  # for the estimate of the remaining time (measured: 1-2 s on quick tasks)
 
 
@@ -41,6 +48,7 @@ class BenchSpec:
     tasks: list[str] = field(default_factory=list)  # empty: every registered task
     policies: list[str] = field(default_factory=lambda: list(DEFAULT_POLICIES))
     seeds: list[int] = field(default_factory=lambda: [1])
+    conditions: list[str] = field(default_factory=lambda: ["clean"])
     episodes: int | None = None
     train_minutes: float | None = None
     eval_episodes: int | None = None
@@ -69,8 +77,11 @@ class BenchSpec:
         bad = [s for s in self.policies if parse_policy(s)[0] not in policy_names()]
         if bad:
             raise ValueError(f"unknown policy(s) {bad}; known: {', '.join(policy_names())}")
-        if not self.seeds or not self.policies:
-            raise ValueError("need at least one policy and one seed")
+        if not self.seeds or not self.policies or not self.conditions:
+            raise ValueError("need at least one policy, one seed and one condition")
+        bad = sorted(set(self.conditions) - set(CONDITIONS))
+        if bad:
+            raise ValueError(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
         if self.jobs < 1 or self.eval_episodes < 1 or self.episodes < 2:
             raise ValueError(f"jobs >= 1, eval_episodes >= 1 and episodes >= 2 needed; got {self.jobs}, "
                              f"{self.eval_episodes}, {self.episodes}")
@@ -82,22 +93,38 @@ def run_label(policy: str) -> str:
     return name + ("__" + options.replace("=", "").replace(",", "_") if options else "")
 
 
+def _splits(spec: BenchSpec) -> dict[str, dict[str, str]]:
+    """Training split -> the evaluations of its runs (condition -> stressors)."""
+    from halo_policy.envs.stressors import DEFAULT_STRESS
+
+    stress = ",".join(f"{k}={v}" for k, v in DEFAULT_STRESS.to_dict().items())
+    splits: dict[str, dict[str, str]] = {}
+    for c in spec.conditions:
+        split = "spurious" if c == "spurious" else "clean"
+        splits.setdefault(split, {})[c] = stress if c == "stressed" else ""
+    return splits
+
+
 def _cells(spec: BenchSpec, prepared: dict) -> list:
     from halo_policy.stages import Cell
 
-    return [Cell(task=t, policy=p, seed=s, data=prepared[t].data,
-                 run_dir=spec.out / "runs" / t / run_label(p) / f"seed{s}", preset=spec.preset,
-                 train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
-                 questions=prepared[t].questions, workers=1, progress=False,
-                 train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides)
-            for t in spec.tasks for p in spec.policies for s in spec.seeds]
+    return [Cell(task=t, policy=p, seed=s, data=prepared[(t, split)].data,
+                 run_dir=spec.out / "runs" / t / run_label(p) / (f"seed{s}" + ("-spurious" if split == "spurious" else "")),
+                 preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
+                 questions=prepared[(t, split)].questions, workers=1, progress=False,
+                 train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides, evaluations=evaluations)
+            for split, evaluations in _splits(spec).items() for t in spec.tasks for p in spec.policies
+            for s in spec.seeds]
 
 
 def _done(cell) -> bool:
-    from halo_policy.stages import read_json
+    from halo_policy.stages import eval_file, read_json
 
-    ev = read_json(cell.run_dir / "eval.json")
-    return ev is not None and ev.get("num_episodes") == cell.eval_episodes
+    for condition in cell.evaluations:
+        ev = read_json(cell.run_dir / eval_file(condition))
+        if ev is None or ev.get("num_episodes") != cell.eval_episodes:
+            return False
+    return True
 
 
 def estimate_minutes(spec: BenchSpec, todo: int) -> float:
@@ -112,13 +139,14 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _run_cell(cell) -> dict[str, Any]:
+def _run_cell(cell) -> list[dict[str, Any]]:
     from halo_policy.stages import train_and_evaluate
 
     try:
         return train_and_evaluate(cell, say=lambda *_: None)
     except Exception as e:  # noqa: BLE001 - one cell's failure is recorded, the bench goes on
-        return {"task": cell.task, "policy": cell.policy, "seed": cell.seed, "error": f"{type(e).__name__}: {e}"}
+        return [{"task": cell.task, "policy": cell.policy, "seed": cell.seed, "condition": c,
+                 "error": f"{type(e).__name__}: {e}"} for c in cell.evaluations]
 
 
 def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
@@ -130,38 +158,41 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
 
     started = time.perf_counter()
     with_vqa = any(parse_policy(p)[0] in VQA_POLICIES for p in spec.policies)
-    prepared = {t: prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers, vqa=with_vqa,
-                                progress=spec.progress, say=say,
-                                augment_copies=spec.train_overrides.get("augment_copies", 2)) for t in spec.tasks}
+    prepared = {(t, split): prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers, vqa=with_vqa,
+                                         progress=spec.progress, say=say,
+                                         augment_copies=spec.train_overrides.get("augment_copies", 2),
+                                         spurious=SPURIOUS_P if split == "spurious" else 0.0)
+                for split in _splits(spec) for t in spec.tasks}
     cells = _cells(spec, prepared)
     todo = [c for c in cells if not _done(c)]
     say(f"{len(cells)} cells, {len(cells) - len(todo)} already done; {len(todo)} to run, {spec.jobs} at a time: "
         f"about {estimate_minutes(spec, len(todo)):.0f} min")
-    records: dict[tuple, dict] = {}
+    records: dict[tuple, list] = {}
     bar = tqdm(total=len(cells), desc="bench", unit="cell", disable=not spec.progress)
     for c in cells:
         if _done(c):
-            records[(c.task, c.policy, c.seed)] = _run_cell(c)  # reads the saved results back
+            records[c.run_dir] = _run_cell(c)  # reads the saved results back
             bar.update()
     if spec.jobs == 1:
         for c in todo:
-            records[(c.task, c.policy, c.seed)] = _run_cell(replace(c, progress=spec.progress))
+            records[c.run_dir] = _run_cell(replace(c, progress=spec.progress))
             bar.update()
     else:
         with cf.ProcessPoolExecutor(spec.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
             futures = {pool.submit(_run_cell, c): c for c in todo}
             for fut in cf.as_completed(futures):
                 c = futures[fut]
-                records[(c.task, c.policy, c.seed)] = rec = fut.result()
+                records[c.run_dir] = recs = fut.result()
                 bar.update()
-                bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: " +
-                                    (f"{rec['success_rate']:.2f}" if "error" not in rec else "error"))
+                bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: " + ", ".join(
+                    f"{r['condition']} {r['success_rate']:.2f}" if "error" not in r else "error" for r in recs))
     bar.close()
-    ordered = [records[(c.task, c.policy, c.seed)] for c in cells]
+    ordered = [r for c in cells for r in records[c.run_dir]]
     for r in ordered:
         if "error" in r:
-            say(f"cell failed: {r['task']} {r['policy']} seed {r['seed']}: {r['error']}")
+            say(f"cell failed: {r['task']} {r['policy']} seed {r['seed']} ({r['condition']}): {r['error']}")
     results = {"preset": spec.preset, "tasks": spec.tasks, "policies": spec.policies, "seeds": spec.seeds,
+               "conditions": spec.conditions,
                "episodes": spec.episodes, "eval_episodes": spec.eval_episodes, "train_minutes": spec.train_minutes,
                "wall_minutes": (time.perf_counter() - started) / 60, "records": ordered}
     write_json(spec.out / "results.json", results)
@@ -171,11 +202,12 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
 
 
 # --- tables ---------------------------------------------------------------------------------------
-def aggregate(records: list[dict], task: str, policy: str) -> dict[str, Any] | None:
+def aggregate(records: list[dict], task: str, policy: str, condition: str = "clean") -> dict[str, Any] | None:
     """Mean success over seeds, its spread, and the Wilson interval of all episodes pooled."""
     from halo_policy.eval.metrics import wilson_interval
 
-    rs = [r for r in records if r["task"] == task and r["policy"] == policy and "error" not in r]
+    rs = [r for r in records if r["task"] == task and r["policy"] == policy and "error" not in r
+          and r.get("condition", "clean") == condition]
     if not rs:
         return None
     rates = [r["success_rate"] for r in rs]
@@ -198,7 +230,7 @@ def _cell_text(a: dict | None) -> str:
     return f"{a['success']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
 
 
-def _table(results: dict, policies: list[str]) -> list[str]:
+def _table(results: dict, policies: list[str], condition: str) -> list[str]:
     from halo_policy.envs import get_spec
 
     tasks = results["tasks"]
@@ -206,7 +238,7 @@ def _table(results: dict, policies: list[str]) -> list[str]:
             "memory fail", "manip. fail"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in policies:
-        aggs = [aggregate(results["records"], t, p) for t in tasks]
+        aggs = [aggregate(results["records"], t, p, condition) for t in tasks]
         ok = [a for a in aggs if a is not None]
         avg = lambda key: (f"{np.mean([a[key] for a in ok if a[key] is not None]):.2f}"  # noqa: E731
                            if ok and any(a[key] is not None for a in ok) else "n/a")
@@ -224,15 +256,18 @@ def format_tables(results: dict) -> str:
     out = [f"# halo bench, preset {results['preset']}", "",
            f"{results['episodes']} demonstrations per task, {results['eval_episodes']} evaluation episodes per cell, "
            f"seeds {seeds}, {results['train_minutes'] or 'the preset'} training minutes per cell; cells: {cell}. "
-           "Failure columns: shares of all episodes (docs/failures.md), averaged over tasks.", "",
-           "## Table I: success rate per task", "", *_table(results, methods)]
-    if ablations:
-        ref = [p for p in ("halo",) if p in results["policies"]]
-        out += ["", "## Table III: retrieval ablations", "", *_table(results, ref + ablations)]
+           "Failure columns: shares of all episodes (docs/failures.md), averaged over tasks.", ""]
+    conditions = results.get("conditions", ["clean"])
+    for condition in conditions:
+        tag = f" ({condition})" if len(conditions) > 1 else ""
+        out += [f"## Table I{tag}: success rate per task", "", *_table(results, methods, condition), ""]
+        if ablations:
+            ref = [p for p in ("halo",) if p in results["policies"]]
+            out += [f"## Table III{tag}: retrieval ablations", "", *_table(results, ref + ablations, condition), ""]
     failed = [r for r in results["records"] if "error" in r]
     if failed:
-        out += ["", "## Failed cells", ""] + [f"- {r['task']} {r['policy']} seed {r['seed']}: {r['error']}"
-                                             for r in failed]
+        out += ["## Failed cells", ""] + [f"- {r['task']} {r['policy']} seed {r['seed']} ({r.get('condition')}): "
+                                          f"{r['error']}" for r in failed]
     return "\n".join(out) + "\n"
 
 
@@ -243,17 +278,18 @@ def plot_results(results: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks, policies = results["tasks"], results["policies"]
+    tasks, conditions = results["tasks"], results.get("conditions", ["clean"])
+    policies = [(p, c) for c in conditions for p in results["policies"]]
     x = np.arange(len(tasks))
     width = 0.8 / len(policies)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(tasks) * len(policies) + 3), 4.0))
-    for i, p in enumerate(policies):
-        aggs = [aggregate(results["records"], t, p) for t in tasks]
+    for i, (p, c) in enumerate(policies):
+        aggs = [aggregate(results["records"], t, p, c) for t in tasks]
         rates = np.array([a["success"] if a else np.nan for a in aggs])
         lo = [a["success"] - a["ci95"][0] if a else 0 for a in aggs]
         hi = [a["ci95"][1] - a["success"] if a else 0 for a in aggs]
         ax.bar(x + (i - (len(policies) - 1) / 2) * width, rates, width, yerr=[np.maximum(lo, 0), np.maximum(hi, 0)],
-               capsize=2, label=p)
+               capsize=2, label=p if len(conditions) == 1 else f"{p} ({c})")
     ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (95% CI)")

@@ -292,6 +292,7 @@ def _cmd_bench(args) -> None:
 
     spec = BenchSpec(out=Path(args.out), preset=args.preset, tasks=args.tasks or [],
                      **({"policies": args.policies} if args.policies else {}), seeds=args.seeds,
+                     conditions=args.conditions,
                      episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
                      jobs=args.jobs, workers=args.workers, progress=not args.no_progress)
     results = run_bench(spec)
@@ -551,6 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated; NAME:key=value,... sets PolicyConfig fields, e.g. halo:k=4 "
                         "(default: halo,halo_no_vqa,standard_transformer,no_memory,oracle)")
     b.add_argument("--seeds", type=lambda t: [int(x) for x in csv(t)], default=[1], help="comma-separated, e.g. 1,2,3")
+    b.add_argument("--conditions", type=csv, default=["clean"],
+                   help="comma-separated from clean, spurious, stressed (docs/conditions.md; default clean)")
     b.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 50)")
     b.add_argument("--train-minutes", type=float, default=None, help="per cell (quick: 10; paper: no limit)")
     b.add_argument("--eval-episodes", type=int, default=None, help="per cell (default 50)")

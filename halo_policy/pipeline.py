@@ -57,7 +57,7 @@ def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
             task=task, policy=policy, seed=0, data=prepared.data, run_dir=spec.out / "runs" / task / policy,
             preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
             questions=prepared.questions, workers=spec.workers, progress=spec.progress,
-            train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides), say=say)
+            train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides), say=say)[0]
         result["policies"][policy] = {k: record[k] for k in (
             "best_val_l1", "train_minutes", "success_rate", "ci95", "decision_accuracy", "mean_latency_ms",
             "memory_failure_rate", "manipulation_failure_rate")}

@@ -32,29 +32,31 @@ class TaskData:
 
 def prepare_task(out: Path, task: str, preset: str, episodes: int, seed: int = 0, workers: int = 2,
                  vqa: bool = True, progress: bool = True, say=print, augment_copies: int = 2,
-                 backbone: str = "efficientnet_lite0") -> TaskData:
-    """OUT/data/TASK (demonstrations and caches) and OUT/vqa/TASK.jsonl.gz (with `vqa`)."""
+                 backbone: str = "efficientnet_lite0", spurious: float = 0.0) -> TaskData:
+    """OUT/data/TASK (demonstrations and caches) and OUT/vqa/TASK.jsonl.gz (with `vqa`); with
+    `spurious` > 0 the spurious training split, in OUT/data/TASK-spurious and OUT/vqa/TASK-spurious."""
     from halo_policy.data.augment import AugmentedBackbone
     from halo_policy.data.collect import CollectionSpec, collect
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.vision import build_backbone
     from halo_policy.vqa import VQASpec, generate_vqa
 
-    data = out / "data" / task
-    say(f"[{task}] demonstrations")
+    name = f"{task}-spurious" if spurious else task
+    data = out / "data" / name
+    say(f"[{name}] demonstrations")
     demos = collect(CollectionSpec(task=task, preset=preset, episodes=episodes, out=data, seed=seed,
-                                   workers=workers), progress=progress)
+                                   workers=workers, spurious=spurious), progress=progress)
     # caches are built here, once, so that policies trained side by side never race to write them
-    say(f"[{task}] feature caches")
+    say(f"[{name}] feature caches")
     model = build_backbone(backbone)
     build_cache(data, model, progress=progress)
     for k in range(augment_copies):
         build_cache(data, AugmentedBackbone(model, k), progress=progress)
     questions, summary = None, None
     if vqa:
-        questions = out / "vqa" / f"{task}.jsonl.gz"
-        say(f"[{task}] VQA pairs")
-        summary = read_json(questions.with_name(f"{task}.summary.json")) if questions.is_file() else None
+        questions = out / "vqa" / f"{name}.jsonl.gz"
+        say(f"[{name}] VQA pairs")
+        summary = read_json(questions.with_name(f"{name}.summary.json")) if questions.is_file() else None
         if summary is None or summary.get("episodes") != episodes:
             summary = generate_vqa(VQASpec(data=data, out=questions, seed=seed))
     return TaskData(data, questions, demos, summary)
@@ -62,7 +64,8 @@ def prepare_task(out: Path, task: str, preset: str, episodes: int, seed: int = 0
 
 @dataclass
 class Cell:
-    """One policy, trained on one task's data with one seed, then evaluated."""
+    """One policy, trained on one task's data with one seed, then evaluated under each condition of
+    `evaluations` (condition name -> drift stressors, "" for none), each in its own eval file."""
 
     task: str
     policy: str  # a registered name, or NAME:key=value,... (PolicyConfig overrides, e.g. halo:k=4)
@@ -77,6 +80,11 @@ class Cell:
     progress: bool = False
     train_overrides: dict = field(default_factory=dict)
     policy_overrides: dict = field(default_factory=dict)
+    evaluations: dict = field(default_factory=lambda: {"clean": ""})
+
+
+def eval_file(condition: str) -> str:
+    return "eval.json" if condition in ("clean", "spurious") else f"eval_{condition}.json"
 
 
 def parse_options(items, what: str) -> dict[str, Any]:
@@ -100,10 +108,9 @@ def parse_policy(spec: str) -> tuple[str, dict[str, Any]]:
     return name, parse_options([o for o in options.split(",") if o], f"policy {spec!r}")
 
 
-def train_and_evaluate(cell: Cell, say=print) -> dict[str, Any]:
-    """Train (or resume, or skip) and evaluate (or reuse) one cell; returns its record."""
+def train_and_evaluate(cell: Cell, say=print) -> list[dict[str, Any]]:
+    """Train (or resume, or skip) and evaluate (or reuse) one cell; returns one record per evaluation."""
     from halo_policy.data.store import write_json
-    from halo_policy.eval.runner import evaluate
     from halo_policy.train import checkpoint as ckpt
     from halo_policy.train.loop import TrainSpec, train
 
@@ -119,15 +126,24 @@ def train_and_evaluate(cell: Cell, say=print) -> dict[str, Any]:
                                   policy_overrides=cell.policy_overrides | options,
                                   vqa=cell.questions if name in VQA_POLICIES else None))
         write_json(run_dir / "train_summary.json", summary)
-    evaluation = read_json(run_dir / "eval.json")
+    return [_evaluated(cell, summary, condition, stress, say) for condition, stress in cell.evaluations.items()]
+
+
+def _evaluated(cell: Cell, summary: dict, condition: str, stress: str, say) -> dict[str, Any]:
+    from halo_policy.data.store import write_json
+    from halo_policy.eval.runner import evaluate
+
+    path = Path(cell.run_dir) / eval_file(condition)
+    evaluation = read_json(path)
     if evaluation is None or evaluation.get("num_episodes") != cell.eval_episodes:
-        say(f"[{cell.task}] evaluate {cell.policy} (seed {cell.seed})")
+        say(f"[{cell.task}] evaluate {cell.policy} (seed {cell.seed}, {condition})")
         t0 = time.perf_counter()
-        evaluation = evaluate(run_dir, episodes=cell.eval_episodes, workers=cell.workers, progress=cell.progress)
+        evaluation = evaluate(cell.run_dir, episodes=cell.eval_episodes, workers=cell.workers,
+                              progress=cell.progress, stress=stress)
         evaluation["eval_seconds"] = time.perf_counter() - t0
-        write_json(run_dir / "eval.json", evaluation)
+        write_json(path, evaluation)
     return {
-        "task": cell.task, "policy": cell.policy, "seed": cell.seed,
+        "task": cell.task, "policy": cell.policy, "seed": cell.seed, "condition": condition,
         "success_rate": evaluation["success_rate"], "ci95": evaluation["ci95"],
         "successes": evaluation["successes"], "episodes": evaluation["num_episodes"],
         "decision_accuracy": evaluation["decision_accuracy"],

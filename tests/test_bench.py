@@ -46,11 +46,29 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
     assert [r.get("success_rate") for r in again["records"]] == [r.get("success_rate") for r in results["records"]]
 
 
+def test_conditions_axis_spurious_split_and_stressed_evaluation(tmp_path):
+    spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["no_memory"], seeds=[1], conditions=["clean", "spurious", "stressed"],
+                     episodes=3, eval_episodes=1, jobs=1, workers=1, progress=False,
+                     train_overrides=FAST, policy_overrides=TINY)
+    results = run_bench(spec)
+    assert sorted(r["condition"] for r in results["records"]) == ["clean", "spurious", "stressed"]
+    assert all("error" not in r for r in results["records"])
+    runs = tmp_path / "runs" / TASK / "no_memory"
+    assert (runs / "seed1" / "eval.json").is_file() and (runs / "seed1" / "eval_stressed.json").is_file()
+    assert json.loads((runs / "seed1" / "eval_stressed.json").read_text())["stress"]["action_noise"] > 0
+    spurious_config = json.loads((runs / "seed1-spurious" / "config.json").read_text())
+    assert spurious_config["data"]["dir"].endswith(f"{TASK}-spurious")
+    md = (tmp_path / "results.md").read_text()
+    assert "Table I (clean)" in md and "Table I (spurious)" in md and "Table I (stressed)" in md
+
+
 def test_bad_bench_arguments_are_named():
     with pytest.raises(ValueError, match="NoSuchTask"):
         BenchSpec(out="x", tasks=["NoSuchTask-v0"])
     with pytest.raises(ValueError, match="nope"):
         BenchSpec(out="x", policies=["nope"])
+    with pytest.raises(ValueError, match="windy"):
+        BenchSpec(out="x", conditions=["windy"])
     with pytest.raises(ValueError, match="key=value|KEY=VALUE"):
         parse_policy("halo:k")
     assert parse_policy("halo:k=4,window=12") == ("halo", {"k": 4, "window": 12})

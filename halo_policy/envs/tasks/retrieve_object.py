@@ -55,9 +55,13 @@ class RetrieveObject(Task):
     name = "RetrieveObject-v0"
     memory_type = "spatial"
 
-    def build(self, scene: sc.Scene) -> None:
+    @property
+    def slot_x(self) -> np.ndarray:
+        """x of each slot (from the config alone, so a replayed task without an env has it too)."""
         K = self.config.num_slots
-        self.slot_x = np.linspace(-0.12, 0.12, K) if K == 2 else np.linspace(-0.2, 0.2, K)
+        return np.linspace(-0.12, 0.12, K) if K == 2 else np.linspace(-0.2, 0.2, K)
+
+    def build(self, scene: sc.Scene) -> None:
         scene.add_pad("goal", (*GOAL_XY, 0), GOAL_RADIUS, (0.2, 0.6, 0.25, 1))
         scene.add_cube("target", (0, SLOT_Y, sc.CUBE_HALF), TARGET_RGBA)
         for i, x in enumerate(self.slot_x):
