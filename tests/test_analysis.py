@@ -106,6 +106,8 @@ def test_drift_from_the_demonstrations_initial_states(stand_in_run, demos, tmp_p
     assert r["policy_actions"] == 48 and r["expert_actions"] == sum(e["expert_steps"] for e in r["episodes"])
     assert (np.asarray(r["expert_histograms"]).sum(axis=1) == r["expert_actions"]).all()
     assert r["expert_split_js"] is not None and 0.0 <= r["expert_split_js"] <= 1.0
+    lo, hi = r["js_ci95"]
+    assert 0.0 <= lo <= hi <= 1.0
     assert out.with_suffix(".png").stat().st_size > 1000
     with pytest.raises(ValueError, match="HeatStove"):
         from halo_policy.analysis.drift import drift

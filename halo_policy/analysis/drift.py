@@ -68,6 +68,21 @@ def js_divergence(p: np.ndarray, q: np.ndarray) -> float:
     return max(0.0, 0.5 * kl(p, m) + 0.5 * kl(q, m))
 
 
+def bootstrap_interval(policy_eps: list[np.ndarray], expert_eps: list[np.ndarray], bins: int,
+                       reps: int = 500, seed: int = 0) -> list[float] | None:
+    """95% percentile interval of the joint JSD over initial states resampled with replacement
+    (a state's rollout and demonstration stay together); None for fewer than 2 states."""
+    n = len(policy_eps)
+    if n < 2:
+        return None
+    hp = np.stack([joint_histogram(a, bins) for a in policy_eps])  # counts add over episodes
+    he = np.stack([joint_histogram(a, bins) for a in expert_eps])
+    rng = np.random.default_rng(seed)
+    draws = [js_divergence(hp[i].sum(0), he[i].sum(0)) for i in (rng.integers(n, size=n) for _ in range(reps))]
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return [float(lo), float(hi)]
+
+
 # --- rollouts from the demonstrations' initial states ----------------------------------------------
 _CTX = None
 
@@ -187,6 +202,7 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
         a = np.concatenate([d["expert_actions"] for d in demos[:half]])
         b = np.concatenate([d["expert_actions"] for d in demos[half:]])
         floor = js_divergence(joint_histogram(a, bins), joint_histogram(b, bins))
+    ci = bootstrap_interval([r["actions"] for r in results], [d["expert_actions"] for d in demos], bins)
     return {
         "kind": KIND,
         "run_dir": str(run_dir),
@@ -200,6 +216,7 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
         "bin_edges": bin_edges(bins).tolist(),
         "num_episodes": len(results),
         "js_divergence": js_divergence(joint_histogram(policy_actions, bins), joint_histogram(expert_actions, bins)),
+        "js_ci95": ci,
         "js_per_dim": [js_divergence(p_marg[a], e_marg[a]) for a in range(A)],
         "expert_split_js": floor,
         "policy_success_rate": float(np.mean([r["success"] for r in results])),
@@ -224,7 +241,9 @@ def format_drift(result: dict[str, Any]) -> str:
         splits[e["split"]] = splits.get(e["split"], 0) + 1
     lines = [
         f"{result['task']}  {result['policy']} ({result['attention']}, k={result['k']})  run {result['run_dir']}",
-        f"JS divergence (joint, {result['bins']} bins per dim, base 2)  {result['js_divergence']:.4f}",
+        f"JS divergence (joint, {result['bins']} bins per dim, base 2)  {result['js_divergence']:.4f}"
+        + ("" if result.get("js_ci95") is None else
+           f"  (95% bootstrap over initial states [{result['js_ci95'][0]:.4f}, {result['js_ci95'][1]:.4f}])"),
         f"JS divergence per action dim                     {dims}",
         f"expert against expert (two halves of the demos)  "
         f"{'n/a' if result['expert_split_js'] is None else format(result['expert_split_js'], '.4f')}"

@@ -171,9 +171,11 @@ def build_report(directory, out=None) -> dict[str, Any]:
     drifts = jsons.get("drift", [])
     if drifts:
         rows = [[d.get("task"), d.get("policy"), d.get("attention"), d.get("num_episodes"), d.get("js_divergence"),
+                 d.get("js_ci95"),
                  ", ".join(f"{x:.3f}" for x in d.get("js_per_dim", [])), d.get("expert_split_js"),
                  d.get("policy_success_rate"), rel_name(p)] for p, d in drifts]
-        body = _table(["task", "policy", "attention", "episodes", "JSD (joint)", "JSD per dim", "expert vs expert",
+        body = _table(["task", "policy", "attention", "episodes", "JSD (joint)", "95% bootstrap", "JSD per dim",
+                       "expert vs expert",
                        "success", "file"], rows)
         body += "".join(page.img(p.with_suffix(".png"), rel_name(p.with_suffix(".png")))
                         for p, _ in drifts if p.with_suffix(".png").is_file())
