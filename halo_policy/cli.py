@@ -455,8 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--backend", default="offline", choices=("offline", "openai"))
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--questions-per-episode", type=int, default=None,
-                   help="query frames drawn per episode, one question each (default 2000: ~20k-30k kept "
-                        "pairs from 50 demonstrations)")
+                   help="query frames drawn per episode, one question each (offline default: per task, "
+                        "900-2000, ~20k-30k kept pairs from 50 demonstrations; openai: 800)")
     q.add_argument("--workers", type=int, default=2, help="offline: episodes generated side by side")
     q.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
     q.add_argument("--summary", default=None, help="summary JSON (default: <out stem>.summary.json)")

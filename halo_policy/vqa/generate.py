@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +20,9 @@ from halo_policy.vqa.openai_backend import LLMConfig, OpenAIBackend
 from halo_policy.vqa.tasks import TaskProfile, profile_for
 
 BACKENDS = ("offline", "openai")
-# offline, quick preset: ~75% are filtered (judge, then the question-prior pass), so 50 demonstrations
-# give ~20k-30k kept pairs (RetrieveObject: 24,349)
-QUESTIONS_PER_EPISODE = 2000
+# openai backend: query frames per episode (one request each per frame batch); the offline backend's
+# default is per task (TaskProfile.offline_draws)
+QUESTIONS_PER_EPISODE = 800
 
 
 @dataclass
@@ -31,7 +31,7 @@ class VQASpec:
     out: Path
     backend: str = "offline"
     seed: int = 0
-    questions_per_episode: int = QUESTIONS_PER_EPISODE
+    questions_per_episode: int | None = None  # None: the task's offline_draws, or QUESTIONS_PER_EPISODE (openai)
     episodes: int | None = None  # only the first N episodes (quick tries); None: all
     summary: Path | None = None  # default: next to ``out``, named <out stem>.summary.json
     llm: LLMConfig = field(default_factory=LLMConfig)
@@ -44,7 +44,7 @@ class VQASpec:
         self.data, self.out = Path(self.data), Path(self.out)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        if self.questions_per_episode < 1:
+        if self.questions_per_episode is not None and self.questions_per_episode < 1:
             raise ValueError(f"--questions-per-episode must be >= 1, got {self.questions_per_episode}")
         if self.episodes is not None and self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
@@ -140,6 +140,9 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
     descs = describe_dataset(spec.data, describer, spec.episodes)
     task = descs[0].task
     profile = profile_for(task)
+    if spec.questions_per_episode is None:
+        spec = replace(spec, questions_per_episode=profile.offline_draws if spec.backend == "offline"
+                       else QUESTIONS_PER_EPISODE)
     backend_info: dict[str, Any] = {}
     if spec.backend == "offline":
         records = offline_records(descs, profile, spec.questions_per_episode, spec.seed, spec.workers)

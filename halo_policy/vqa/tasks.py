@@ -32,6 +32,9 @@ class TaskProfile:
     events: dict[str, str] = field(default_factory=dict)  # event name (digits as {i}) -> "When did {...}?"
     counted: dict[str, tuple[str, ...]] = field(default_factory=dict)  # "{...} by frame s" -> event names
     phases: tuple[Phase, ...] = ()
+    # offline backend: query frames drawn per episode by default, so that 50 quick-preset
+    # demonstrations give the paper's 20k-30k kept pairs (measured; docs/vqa.md)
+    offline_draws: int = 2000
 
     # -- objects
 
@@ -92,6 +95,7 @@ PROFILES: dict[str, TaskProfile] = {
         phases=(Phase("covers_lowered", None, "was the red block hidden under a cover"),),
     ),
     "ReturnToContainer-v0": TaskProfile(
+        offline_draws=1200,
         description=("A block rests on one of three coloured plates. The robot picks it up, puts it in the "
                      "sink, waits, then must put it back on the plate it came from. Once the block has "
                      "left, nothing in view shows which plate that was, so the robot must remember it."),
@@ -103,6 +107,7 @@ PROFILES: dict[str, TaskProfile] = {
                 Phase("placed_in_sink", "picked_from_sink", "was the block in the sink")),
     ),
     "StoreNObjects-v0": TaskProfile(
+        offline_draws=900,
         description=("Blocks stand on the table beside a tall-walled bin that hides its contents. The robot "
                      "must put exactly N blocks (N is in the instruction) into the bin, then press the "
                      "button. It cannot see how many are already inside, so it must count them."),
