@@ -61,15 +61,10 @@ class BenchSpec:
     def __post_init__(self):
         from halo_policy.envs import task_ids
         from halo_policy.models.registry import policy_names
-        from halo_policy.stages import parse_policy
+        from halo_policy.stages import fill_from_preset, parse_policy
 
-        if self.preset not in BENCH_PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(BENCH_PRESETS)}")
-        p = BENCH_PRESETS[self.preset]
+        fill_from_preset(self, BENCH_PRESETS)
         self.out = Path(self.out)
-        for name in ("episodes", "train_minutes", "eval_episodes", "jobs"):
-            if getattr(self, name) is None:
-                setattr(self, name, p[name])
         self.tasks = list(self.tasks) or task_ids()
         unknown = sorted(set(self.tasks) - set(task_ids()))
         if unknown:

@@ -35,13 +35,10 @@ class JobSpec:
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
 
     def __post_init__(self):
-        if self.preset not in JOB_PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(JOB_PRESETS)}")
-        p = JOB_PRESETS[self.preset]
+        from halo_policy.stages import fill_from_preset
+
+        fill_from_preset(self, JOB_PRESETS)
         self.out = Path(self.out)
-        self.episodes = p["episodes"] if self.episodes is None else self.episodes
-        self.train_minutes = p["train_minutes"] if self.train_minutes is None else self.train_minutes
-        self.eval_episodes = p["eval_episodes"] if self.eval_episodes is None else self.eval_episodes
 
 
 def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:

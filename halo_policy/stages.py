@@ -18,6 +18,15 @@ from typing import Any
 VQA_POLICIES = ("halo",)
 
 
+def fill_from_preset(spec, presets: dict[str, dict]) -> None:
+    """Set every field of `spec` that is None from `presets[spec.preset]` (unknown presets raise)."""
+    if spec.preset not in presets:
+        raise ValueError(f"unknown preset {spec.preset!r}; choose one of {', '.join(presets)}")
+    for name, value in presets[spec.preset].items():
+        if getattr(spec, name) is None:
+            setattr(spec, name, value)
+
+
 def read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
