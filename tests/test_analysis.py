@@ -125,12 +125,12 @@ def _reach(selected: set[int], window: int, n_local: int) -> set[int]:
 
 def test_explain_views_and_hard_gradient_attribution(stand_in_run, tmp_path, capsys):
     out = tmp_path / "explain"
-    steps = 64  # 8 queries
+    steps = 128  # 16 queries
     assert cli.main(["explain", "--run", str(stand_in_run), "--task", TASK, "--seed", "5000", "--max-steps",
-                     str(steps), "--out", str(out), "--views", "3", "--attribution", "56"]) == 0
+                     str(steps), "--out", str(out), "--views", "3", "--attribution", "120"]) == 0
     printed = capsys.readouterr().out
     r = json.loads((out / "explain.json").read_text())
-    assert r["kind"] == "halo.explain" and len(r["queries"]) == 8 and "Grad-CAM at step 56" in printed
+    assert r["kind"] == "halo.explain" and len(r["queries"]) == 16 and "Grad-CAM at step 120" in printed
     E = r["entries_per_stride"]
     for q in r["queries"]:
         assert q["memory_entries"] == q["query"] * E
@@ -144,21 +144,28 @@ def test_explain_views_and_hard_gradient_attribution(stand_in_run, tmp_path, cap
     assert (out / r["timeline_png"]).is_file() and "<img" in (out / "explain.html").read_text()
 
     a = r["attributions"][0]
-    assert a["step"] == 56 and a["matches_closed_loop"]  # the replay is the closed loop's computation
+    assert a["step"] == 120 and a["matches_closed_loop"]  # the replay is the closed loop's computation
     cams = np.asarray(a["cams"])
-    assert cams.shape == (8, 2, 2, 2) and (cams >= 0).all()  # frames x cameras x 2x2 token map
+    assert cams.shape == (16, 2, 2, 2) and (cams >= 0).all()  # frames x cameras x 2x2 token map
     assert sum(a["frame_share"]) == pytest.approx(1.0, abs=1e-4)
     # hard gradient: a past frame reaches the action only through a selected entry (or the query's
     # local window), so frames outside that reach get exactly zero
-    q = r["queries"][7]
+    q = r["queries"][15]
     selected = {e["index"] for layer in q["layers"] for head in layer["heads"] for e in head}
     window, n_local = 6, 1
     reach = _reach(selected, window, n_local) | set(range(q["memory_entries"] - window, q["memory_entries"]))
-    for f in range(7):
-        cam_entries = {f * E, f * E + 1}
-        if not cam_entries & reach:
-            assert a["frame_share"][f] == 0.0, f
-    assert a["frame_share"][7] > 0  # the current view always counts
+    unreachable = [f for f in range(15) if not {f * E, f * E + 1} & reach]
+    assert unreachable  # with k = 2 of 45 entries some frames are out of reach: the check is not vacuous
+    for f in unreachable:
+        assert a["frame_share"][f] == 0.0, f
+    assert any(a["frame_share"][f] > 0 for f in range(15) if f not in unreachable)
+    assert a["frame_share"][15] > 0  # the current view always counts
+    # the training backward (straight-through) reaches entries the forward left out
+    from halo_policy.analysis.explain import explain
+
+    st = explain(stand_in_run, seed=5000, out=tmp_path / "st", max_steps=steps, views=1, attribution_steps=[120],
+                 gradient="straight-through")["attributions"][0]
+    assert st["matches_closed_loop"] and any(st["frame_share"][f] > 0 for f in unreachable)
 
 
 def test_explain_refuses_a_policy_without_memory(tmp_path, monkeypatch):
