@@ -60,10 +60,10 @@ COLOURS = {"red", "green", "blue", "yellow", "purple", "orange", "black", "white
            "gray", "cyan", "magenta", "violet"}
 # objects and containers a writer may name; one the episode does not have is a hallucination
 NOUNS = {"block", "cube", "cover", "cup", "mug", "sponge", "plate", "bowl", "bin", "sink", "drawer", "basket",
-         "stove", "burner", "button", "mat", "ball", "bottle", "can", "apple", "banana", "towel", "tray", "shelf",
+         "stove", "burner", "button", "mat", "ball", "bottle", "apple", "banana", "towel", "tray", "shelf",
          "cabinet", "lid", "pot", "pan", "jar", "knife", "spoon", "fork", "bag", "container", "door", "tissue",
          "cloth", "toy", "brick", "cylinder", "sphere", "box", "bucket", "kettle", "oven", "microwave",
-         "fridge", "glass", "carrot", "lemon", "orange", "marker", "pen", "book", "tape", "box"}
+         "fridge", "carrot", "lemon", "marker", "book"}
 ALWAYS = {"robot", "gripper", "hand", "arm", "table", "camera", "image", "scene", "object", "frame", "partner",
           "finger", "wrist", "view"}
 NUMBER_WORDS = {w: i for i, w in enumerate("zero one two three four five six seven eight nine ten".split())}
@@ -189,11 +189,12 @@ class Vocabulary:
 
     profile: TaskProfile
     truth: GroundTruth
-    categories: dict[str, dict[int | None, str]] = field(default_factory=dict)  # stem -> index -> object
-    patterns: list[tuple[re.Pattern, str]] = field(default_factory=list)
-    allowed: set[str] = field(default_factory=set)
-    events: dict[str, list[frozenset[str]]] = field(default_factory=dict)  # name -> keyword sets
-    clauses: dict[str, str] = field(default_factory=dict)  # exact phrases (the profile's) -> event name
+    instruction: str = ""
+    categories: dict[str, dict[int | None, str]] = field(default_factory=dict, init=False)  # stem -> index -> name
+    patterns: list[tuple[re.Pattern, str]] = field(default_factory=list, init=False)  # longest words first
+    allowed: set[str] = field(default_factory=set, init=False)  # words the episode's text uses
+    events: dict[str, list[frozenset[str]]] = field(default_factory=dict, init=False)  # name -> keyword sets
+    clauses: dict[str, str] = field(default_factory=dict, init=False)  # the profile's exact phrase -> event
 
     def __post_init__(self):
         p, gt = self.profile, self.truth
@@ -208,7 +209,7 @@ class Vocabulary:
         for w in sorted(words, key=len, reverse=True):
             body = r"[\s-]+".join(map(re.escape, w.split()))
             self.patterns.append((re.compile(rf"\b{body}(e?s)?\b(?:\s*(?:#|no\.)?\s*(\d+)\b)?"), words[w]))
-        text = " ".join([p.description, self.truth_instruction, *words, *p.stems, *p.counted,
+        text = " ".join([p.description, self.instruction, *words, *p.stems, *p.counted,
                          *(ph.words for ph in p.phases), *(event_words(e) for e, _ in gt.events)])
         self.allowed = {_singular(t) for t in _tokens(text)} | ALWAYS
         names = {e for e, _ in gt.events}
@@ -220,8 +221,6 @@ class Vocabulary:
             sets.append(_keywords(clause))
             self.clauses[clause.lower()] = name
             self.events[name] = sets
-
-    truth_instruction: str = ""
 
     def mentions(self, text: str) -> list[Mention]:
         """Objects named in ``text`` (normalised), left to right; longest names first."""
@@ -289,7 +288,7 @@ class Auditor:
 
     def __init__(self, truth: GroundTruth, profile: TaskProfile, instruction: str = "") -> None:
         self.gt, self.profile = truth, profile
-        self.vocab = Vocabulary(profile, truth, truth_instruction=instruction)
+        self.vocab = Vocabulary(profile, truth, instruction)
 
     # -- what is asked
 

@@ -4,7 +4,9 @@ Generation: task instruction and description, the event summary with frame numbe
 per-camera object boxes, a list of QUERY-FRAME INDEXES, one memory question and concise answer per
 index, a JSON reply. Judging: the same episode context plus a bundle of candidates with integer ids,
 scores 1-5 and keep/skip, a JSON reply. Only frames up to the last query frame of a request are shown:
-questions are about the past.
+questions are about the past. The single-prompt baseline: the whole raw trajectory (proprioception,
+actions, object positions and boxes per frame, no event summary), optionally the frames as images, and
+every query frame of the episode in one request, answered in the generation schema.
 """
 
 from __future__ import annotations
