@@ -124,6 +124,7 @@ PROFILES: dict[str, TaskProfile] = {
         phases=(Phase("stove_on", "stove_off", "was the stove on"),),
     ),
     "CollabStore-v0": TaskProfile(
+        offline_draws=1100,
         description=("A partner gripper puts one to three purple blocks into an opaque bin and leaves. The "
                      "robot must add purple blocks from its own pile until the bin holds the total in the "
                      "instruction, then add the green block. It must remember how many the partner stored."),
