@@ -32,12 +32,12 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def episodes(data):
     cache = build_cache(data, build_backbone("efficientnet_lite0", None), progress=False)
-    return load_episodes(data, cache, 8, 48, oracle=True), cache
+    return load_episodes(data, cache, 8, 48, oracle=True, keyframes=True), cache
 
 
 def test_every_paper_baseline_is_registered():
     expected = {"halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle", "window", "strided",
-                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba"}
+                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed"}
     assert expected <= set(policy_names())
 
 

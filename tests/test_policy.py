@@ -194,3 +194,48 @@ def test_hierarchical_attends_inside_the_best_segments_only():
     keys[..., 4:8, :] = 1.0  # the second segment matches the query
     sel = att.select(q, keys, visible)
     assert torch.nonzero(sel[0, 0, 0]).flatten().tolist() == [4, 5, 6, 7]
+
+
+def test_keyframe_memory_streams_like_the_parallel_pass_and_ignores_other_frames():
+    """hand_designed: retrieval sees keyframe entries only. Streaming equals the parallel pass, and
+    changing a non-keyframe older than the local window changes nothing."""
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(attention="full", keyframes_only=True, window=3)).eval()
+    policy.set_normalization(torch.zeros(A), torch.ones(A), torch.zeros(P), torch.ones(P))
+    batch = random_episode_batch()
+    F_ = batch[K.PROPRIO].shape[1]
+    keys = torch.zeros(2, F_, dtype=torch.bool)
+    keys[:, 0] = keys[:, 4] = True
+    batch[K.FRAME_KEY] = keys
+    with torch.no_grad():
+        parallel = parallel_readouts(policy, batch)
+    policy.reset()
+    for s in range(F_):
+        obs = {K.FEATURES: batch[K.FEATURES][:1, s], K.PROPRIO: batch[K.PROPRIO][:1, s],
+               K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1], K.KEYFRAME: keys[:1, s],
+               K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][:1, s - 1] if s else None}
+        torch.testing.assert_close(policy.predict_action_chunk(obs)[0], parallel[0, s], atol=2e-5, rtol=1e-4)
+    changed = {k: v.clone() if torch.is_tensor(v) else v for k, v in batch.items()}
+    changed[K.FEATURES][:, 1] += 5.0  # frame 1: no keyframe, and out of the last query's local window
+    with torch.no_grad():
+        again = parallel_readouts(policy, changed)
+    torch.testing.assert_close(again[:, -1], parallel[:, -1])
+    with pytest.raises(ValueError, match="keyframe"):
+        policy.reset()
+        policy.predict_action_chunk({k: v for k, v in obs.items() if k != K.KEYFRAME})
+
+
+def test_keyframe_rule_marks_changes_and_events():
+    import numpy as np
+
+    from halo_policy.envs.keyframes import KeyframeTracker, keyframes
+
+    pixels = np.zeros((4, 2, 3), int)
+    pixels[0, 0, 0] = pixels[1, 0, 0] = 10  # object 0 seen in frames 0, 1
+    pixels[2, 1, 1] = 10  # object 1 in frame 2 (a change)
+    pixels[3, 1, 1] = 10  # frame 3: same as frame 2, but an event happened at step 20
+    steps = np.array([0, 8, 16, 24])
+    flags = keyframes(pixels, steps, [20])
+    assert flags.tolist() == [True, False, True, True]
+    tracker = KeyframeTracker()
+    assert [tracker(p, int(s), [20]) for p, s in zip(pixels, steps)] == flags.tolist()

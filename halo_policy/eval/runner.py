@@ -132,12 +132,18 @@ class ClosedLoopAgent:
         warm = {cam: blank[i] for i, cam in enumerate(CAMERAS)} | {"proprio": np.zeros(c.proprio_dim, np.float32)}
         if self.uses_oracle:
             warm["oracle"] = np.zeros(c.oracle_dim, np.float32)
+        if self.uses_keyframes:
+            warm["keyframe"] = True
         self.query(warm, "warm up", None)
         self.policy.reset()
 
     @property
     def uses_oracle(self) -> bool:
         return self.policy.config.oracle_dim > 0
+
+    @property
+    def uses_keyframes(self) -> bool:
+        return self.policy.config.keyframes_only
 
     def query(self, obs: dict, instruction: str, actions_since: np.ndarray | None) -> tuple[np.ndarray, float, float]:
         """(the next `stride` actions clipped to [-1, 1], encode ms, infer ms)."""
@@ -156,6 +162,8 @@ class ClosedLoopAgent:
         }
         if "oracle" in obs:
             batch[K.ORACLE] = torch.as_tensor(obs["oracle"], dtype=torch.float32, device=self.device)[None]
+        if "keyframe" in obs:
+            batch[K.KEYFRAME] = torch.tensor([bool(obs["keyframe"])], device=self.device)
         chunk = self.policy.predict_action_chunk(batch)[0].detach().cpu().numpy().astype(np.float64)
         actions = np.clip(self._blend(chunk, first=actions_since is None), -1.0, 1.0).astype(np.float32)
         t2 = time.perf_counter()
@@ -192,12 +200,19 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     frames: dict[str, list[np.ndarray]] = {cam: [] for cam in CAMERAS}
     encode_ms, infer_ms = [], []
     since, step, done = None, 0, False
+    keyframe = None
+    if agent.uses_keyframes:
+        from halo_policy.envs.keyframes import KeyframeTracker
+
+        keyframe = KeyframeTracker()
     while not done:
         if record_frames:
             for cam in CAMERAS:
                 frames[cam].append(obs[cam])
         if agent.uses_oracle:  # the privileged hidden variable, as the stored episodes give it in training
             obs = obs | {"oracle": env.task.oracle_features(step)}
+        if keyframe is not None:  # the hand_designed memory's rule, as on the stored episodes
+            obs = obs | {"keyframe": keyframe(env.frame_annotations()[1], step, [e.step for e in env.task.events])}
         chunk, enc, inf = agent.query(obs, instruction, since)
         encode_ms.append(enc)
         infer_ms.append(inf)

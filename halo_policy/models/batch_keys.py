@@ -13,6 +13,8 @@ QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
 TARGET_MASK = "target_mask"  # (B, Q, H) bool, False past the episode's end or on padding
+FRAME_KEY = "frame_key"  # (B, F) bool: the frame is a keyframe (hand_designed memory, envs/keyframes.py)
+KEYFRAME = "keyframe"  # closed loop: (B,) bool, the current observation is a keyframe
 QUERY_ORACLE = "query_oracle"  # (B, Q, O) the privileged hidden variable at each query (oracle policy)
 ORACLE = "oracle"  # closed loop: (B, O) the same at the current step
 ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since the previous query

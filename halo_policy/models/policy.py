@@ -64,6 +64,9 @@ class PolicyConfig:
     # the `oracle` control: > 0 feeds the privileged hidden variable (Task.oracle_features, this many
     # numbers) into every query's readout token
     oracle_dim: int = 0
+    # the `hand_designed` memory: retrieval sees only keyframe entries (envs/keyframes.py); the local
+    # layers still see the recent window
+    keyframes_only: bool = False
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -237,6 +240,15 @@ class HaloPolicy(nn.Module):
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
         return emb.flatten(1, 2), entry_valid
 
+    def _retrieval_valid(self, batch: dict) -> torch.Tensor | None:
+        """(B, N) the entries the retrieval layers may see: keyframes only for the hand_designed memory."""
+        if not self.config.keyframes_only:
+            return None
+        if K.FRAME_KEY not in batch:
+            raise ValueError(f"policy {self.config.policy!r} needs keyframe flags ({K.FRAME_KEY!r} in the batch)")
+        keys = batch[K.FRAME_KEY]
+        return keys[:, :, None].expand(*keys.shape, self.config.entries_per_stride).flatten(1)
+
     def _question_steps(self, batch: dict) -> torch.Tensor:
         """Step tokens (B, V, T, d) of the questions: their frame's observation, the question in place
         of the instruction."""
@@ -261,7 +273,7 @@ class HaloPolicy(nn.Module):
         if has_vqa:  # questions ride along as extra queries
             steps = torch.cat([steps, self._question_steps(batch)], dim=1)
             strides = torch.cat([strides, batch[K.VQA_STRIDES]], dim=1)
-        out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid)
+        out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid, self._retrieval_valid(batch))
         pred = self.actions_from(out[:, :Q, -1])  # (B, Q, H, A), normalised
         target = self._norm(batch[K.TARGET_ACTIONS], "action")
         mask = batch[K.TARGET_MASK][..., None].float()
@@ -283,7 +295,7 @@ class HaloPolicy(nn.Module):
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
         entries, entry_valid = self._memory(batch)
         out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
-                            batch[K.VQA_STRIDES], entry_valid)
+                            batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
         B, V = batch[K.VQA_STEPS].shape
         return self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
 
@@ -292,6 +304,7 @@ class HaloPolicy(nn.Module):
         """Clear the memory: call at every episode start."""
         self.state = None
         self._pending_obs = None  # the last query's observation embeddings, written at the next query
+        self._pending_key = None  # and whether it was a keyframe (hand_designed)
         self._step = 0
 
     @torch.no_grad()
@@ -303,8 +316,13 @@ class HaloPolicy(nn.Module):
         if self.state is None:
             self.state = self.backbone.new_state()
         B = obs[K.PROPRIO].shape[0]
+        if c.keyframes_only and K.KEYFRAME not in obs:
+            raise ValueError(f"policy {c.policy!r} needs obs[{K.KEYFRAME!r}]: whether this observation is a keyframe")
+        keep = None
+        if self._pending_key is not None:
+            keep = self._pending_key[:, None].expand(B, c.entries_per_stride)
         if self._pending_obs is not None and c.use_memory and not c.action_entries:
-            self.state = self.backbone.append_entries(self.state, self._pending_obs)
+            self.state = self.backbone.append_entries(self.state, self._pending_obs, keep)
         elif self._pending_obs is not None and c.use_memory:
             since = obs.get(K.ACTIONS_SINCE)
             if since is None or tuple(since.shape) != (B, c.stride, c.action_dim):
@@ -314,12 +332,13 @@ class HaloPolicy(nn.Module):
             prev = torch.full((B,), self._step - c.stride, device=obs[K.PROPRIO].device)
             act = self.embed_actions(obs[K.ACTIONS_SINCE], prev)
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
-            self.state = self.backbone.append_entries(self.state, entries)
+            self.state = self.backbone.append_entries(self.state, entries, keep)
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
         obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
         self._pending_obs = obs_emb
+        self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None
         self._step += c.stride
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean
         if c.binary_actions:

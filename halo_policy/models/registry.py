@@ -8,6 +8,8 @@
 - `smt`: Scene Memory Transformer-like, the history pooled by attention into one embedding.
 - `lstm`, `mamba`: the retrieval layers read the memory through a recurrent scan over the entries
   (an LSTM; a pure-PyTorch selective state-space scan) instead of attention (models/recurrent.py).
+- `hand_designed`: MemER-like keyframes: full attention, but the retrieval layers see only entries of
+  keyframes chosen by a rule (a change in the objects seen, or a task event; envs/keyframes.py).
 - `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
   attend to the cached states of the last two segments (16 strides) of entries.
 - Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the
@@ -61,3 +63,4 @@ register_policy("smt", attention="pooled", use_memory=True)
 register_policy("lstm", attention="lstm", use_memory=True)
 register_policy("mamba", attention="mamba", use_memory=True)
 register_policy("transformer_xl", attention="none", use_memory=True, window=48)
+register_policy("hand_designed", attention="full", use_memory=True, keyframes_only=True)

@@ -98,6 +98,7 @@ class StreamingState:
     retrieval_k: list = field(default_factory=list)
     retrieval_v: list = field(default_factory=list)
     num_entries: int = 0
+    retrieval_keep: torch.Tensor | None = None  # (B, N) bool: entries retrieval may see (None: all)
 
     @property
     def empty(self) -> bool:
@@ -114,10 +115,12 @@ class MemoryTransformer(nn.Module):
         self.norm_out = nn.LayerNorm(d)
 
     # --- parallel (training) ---------------------------------------------------------------------
-    def forward(self, entries, steps, entries_per_stride: int, query_strides, entry_valid=None):
+    def forward(self, entries, steps, entries_per_stride: int, query_strides, entry_valid=None,
+                retrieval_valid=None):
         """entries (B, N, D); steps (B, Q, T, D) the tokens of query strides `query_strides` (B, Q).
 
-        A query at stride s sees entries of strides < s, i.e. indices < s * entries_per_stride.
+        A query at stride s sees entries of strides < s, i.e. indices < s * entries_per_stride;
+        `retrieval_valid` (B, N) further limits what the retrieval layers see (keyframes).
         Returns the step tokens after the last layer, (B, Q, T, D).
         """
         B, Q, T, D = steps.shape
@@ -135,7 +138,8 @@ class MemoryTransformer(nn.Module):
             x = self._local_steps(layer, x, k, v, expand(recent), T)
             entries = entries_next
         own = torch.block_diag(*[torch.ones(T, T, dtype=torch.bool, device=x.device)] * Q)
-        mem_mask = expand(past)[:, 0]  # (B, Q*T, N)
+        kept = past if retrieval_valid is None else past & retrieval_valid[:, None, :]
+        mem_mask = expand(kept)[:, 0]  # (B, Q*T, N)
         for layer in self.retrieval:
             mk, mv = layer.memory_kv(entries)
             x = layer(x, own, mk, mv, mem_mask)
@@ -154,8 +158,10 @@ class MemoryTransformer(nn.Module):
     def new_state(self) -> StreamingState:
         return StreamingState()
 
-    def append_entries(self, state: StreamingState, entries: torch.Tensor) -> StreamingState:
-        """Write new entries (B, n, D) into the memory; returns the updated state."""
+    def append_entries(self, state: StreamingState, entries: torch.Tensor, keep: torch.Tensor | None = None
+                       ) -> StreamingState:
+        """Write new entries (B, n, D) into the memory; `keep` (B, n) bool marks those retrieval may
+        see (default: all). Returns the updated state."""
         x = entries
         lk, lv = [], []
         for i, layer in enumerate(self.local):
@@ -173,7 +179,13 @@ class MemoryTransformer(nn.Module):
                 k, v = torch.cat([state.retrieval_k[i], k], dim=2), torch.cat([state.retrieval_v[i], v], dim=2)
             rk.append(k)
             rv.append(v)
-        return StreamingState(lk, lv, rk, rv, state.num_entries + entries.shape[1])
+        keep_all = state.retrieval_keep
+        if keep is not None or keep_all is not None:
+            B, n = entries.shape[:2]
+            new = torch.ones(B, n, dtype=torch.bool, device=entries.device) if keep is None else keep
+            old = torch.ones(B, state.num_entries, dtype=torch.bool, device=entries.device) if keep_all is None else keep_all
+            keep_all = torch.cat([old, new], dim=1)
+        return StreamingState(lk, lv, rk, rv, state.num_entries + entries.shape[1], keep_all)
 
     def query(self, state: StreamingState, steps: torch.Tensor) -> torch.Tensor:
         """The tokens (B, T, D) of the current step, given everything written so far -> (B, T, D)."""
@@ -193,6 +205,7 @@ class MemoryTransformer(nn.Module):
                 x = layer(x, own, None, None, None)
             else:
                 n = state.num_entries
-                mask = torch.ones(1, T, n, dtype=torch.bool, device=x.device)
+                mask = (torch.ones(1, T, n, dtype=torch.bool, device=x.device) if state.retrieval_keep is None
+                        else state.retrieval_keep[:, None, :].expand(B, T, n))
                 x = layer(x, own, state.retrieval_k[i], state.retrieval_v[i], mask)
         return self.norm_out(x)

@@ -37,6 +37,7 @@ class EpisodeArrays:
     # VQA co-training: (frame index, question Qwen3 ids, answer indices ending in EOS) per question
     vqa: list = field(default_factory=list)
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
+    keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -50,7 +51,7 @@ class EpisodeArrays:
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
-                  augmented_caches=(), oracle: bool = False):
+                  augmented_caches=(), oracle: bool = False, keyframes: bool = False):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
     `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
     store = DatasetStore(data_dir)
@@ -71,6 +72,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             text = np.asarray(encode_text(ep.instruction, max_text_tokens), np.int64)
             success = bool(ep.success)
             oracle_feats = _oracle_features(path, ep, frame_steps) if oracle else None
+            keys = _keyframes(path, ep, frame_steps) if keyframes else None
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -82,7 +84,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats))
+                                 oracle=oracle_feats, keyframes=keys))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
@@ -96,6 +98,16 @@ def _oracle_features(path, ep, frame_steps) -> np.ndarray:
                          "it needs episodes collected in our simulated tasks")
     task = replay_task(ep.task, ep.preset, ep.hidden, ep.events)
     return np.stack([task.oracle_features(int(s)) for s in frame_steps]).astype(np.float32)
+
+
+def _keyframes(path, ep, frame_steps) -> np.ndarray:
+    from halo_policy.envs.keyframes import keyframes
+
+    pixels = ep.read("object_pixels")
+    if pixels.size == 0:
+        raise ValueError(f"{path}: the episode has no object annotations, which the hand_designed memory's "
+                         "keyframe rule reads")
+    return keyframes(pixels, frame_steps, [e["step"] for e in ep.events])
 
 
 def split_episodes(episodes, val_fraction: float, seed: int):
@@ -175,6 +187,11 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
+    if all(e.keyframes is not None for e in episodes):
+        keys = np.zeros((B, Fm), bool)
+        for b, e in enumerate(episodes):
+            keys[b, :e.num_frames] = e.keyframes[e.memory_frames]
+        batch[K.FRAME_KEY] = torch.from_numpy(keys)
     if all(e.oracle is not None for e in episodes):
         oracle = np.zeros((B, Q, episodes[0].oracle.shape[1]), np.float32)
         for b, e in enumerate(episodes):

@@ -188,7 +188,8 @@ def train(spec: TrainSpec) -> dict:
     augmented = [build_cache(spec.data, AugmentedBackbone(backbone, k), progress=spec.progress and rank == 0)
                  for k in range(cfg.augment_copies)]
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
-                             augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0)
+                             augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
+                             keyframes=policy_cfg.keyframes_only)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
