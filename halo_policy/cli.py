@@ -505,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     ty.add_argument("--bits", default="1,2,4,8", help="bits of information the answer needs")
     ty.add_argument("--steps", type=int, default=300, help="updates per cell at most")
     ty.add_argument("--seed", type=int, default=0)
-    ty.add_argument("--workers", type=int, default=1, help="cells trained in parallel processes")
+    ty.add_argument("--workers", type=int, default=2, help="cells trained in parallel processes (one per core)")
     ty.add_argument("--out", default="toy/toy.json", help="results JSON (the heat map beside it)")
     ty.add_argument("--no-progress", action="store_true")
     ty.set_defaults(fn=_cmd_toy)
