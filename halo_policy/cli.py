@@ -294,7 +294,8 @@ def _cmd_bench(args) -> None:
                      **({"policies": args.policies} if args.policies else {}), seeds=args.seeds,
                      conditions=args.conditions,
                      episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
-                     jobs=args.jobs, workers=args.workers, progress=not args.no_progress)
+                     jobs=args.jobs, workers=args.workers, progress=not args.no_progress,
+                     train_overrides={"epochs": args.epochs} if args.epochs else {})
     results = run_bench(spec)
     print()
     print(format_tables(results))
@@ -555,7 +556,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--conditions", type=csv, default=["clean"],
                    help="comma-separated from clean, spurious, stressed (docs/conditions.md; default clean)")
     b.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 50)")
-    b.add_argument("--train-minutes", type=float, default=None, help="per cell (quick: 10; paper: no limit)")
+    b.add_argument("--train-minutes", type=float, default=None,
+                   help="per cell (quick: 10; paper: no limit); with --epochs, 0 trains the epochs whatever the time")
+    b.add_argument("--epochs", type=int, default=None,
+                   help="epochs per cell: equal updates for every policy, whatever the machine's load")
     b.add_argument("--eval-episodes", type=int, default=None, help="per cell (default 50)")
     b.add_argument("--jobs", type=int, default=None, help="cells trained side by side (quick: 2)")
     b.add_argument("--workers", type=int, default=2, help="collection workers")
