@@ -37,7 +37,7 @@ def episodes(data):
 
 def test_every_paper_baseline_is_registered():
     expected = {"halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle", "window", "strided",
-                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed"}
+                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed", "token_merging"}
     assert expected <= set(policy_names())
 
 

@@ -54,7 +54,7 @@ def parallel_readouts(policy, batch):
 
 @pytest.mark.parametrize("attention,options", [
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
-    ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}),
+    ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
 ])
 def test_streaming_equals_parallel(attention, options):
@@ -239,3 +239,15 @@ def test_keyframe_rule_marks_changes_and_events():
     assert flags.tolist() == [True, False, True, True]
     tracker = KeyframeTracker()
     assert [tracker(p, int(s), [20]) for p, s in zip(pixels, steps)] == flags.tolist()
+
+
+def test_token_merging_keeps_k_slots_and_merges_the_most_similar_neighbours():
+    att = build_attention("merged", d_model=4, n_heads=1, k=2)
+    k = torch.tensor([[1.0, 0, 0, 0], [0.9, 0.1, 0, 0], [0, 0, 1.0, 0]])[None]  # (H=1, N=3, dh=4)
+    v = torch.tensor([[1.0, 0, 0, 0], [3.0, 0, 0, 0], [0, 0, 5.0, 0]])[None]
+    snaps = att._merged(k, v, [2, 3])
+    assert snaps[2][0].shape[1] == 2  # within budget: nothing merged
+    keys, vals = snaps[3]
+    assert keys.shape[1] == 2  # entries 0 and 1 (alike) merged, entry 2 kept
+    torch.testing.assert_close(vals[0, 0], torch.tensor([2.0, 0, 0, 0]))
+    torch.testing.assert_close(vals[0, 1], v[0, 2])

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from halo_policy.models import batch_keys as K
-from halo_policy.models import recurrent  # noqa: F401  (registers the lstm and mamba memories)
+from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
 from halo_policy.models.attention import attention_names
 from halo_policy.models.text_head import TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer

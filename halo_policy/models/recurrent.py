@@ -6,6 +6,8 @@ instead of by attention: each step token receives the scan's state after the las
 entries, so they agree like every attention variant (tests/test_policy.py).
 
 - `lstm`: an LSTM over the entries.
+- `merged` (the `token_merging` policy): a fixed budget of k slots kept by merging the most
+  similar temporally adjacent entries.
 - `mamba`: a selective state-space scan (Mamba's S6 block: input-dependent step size, B and C, a
   causal depthwise convolution and a SiLU gate), in pure PyTorch so it runs on the CPU; it is a
   sequential loop over entries, which is fine at our memory lengths (hundreds of entries).
@@ -74,3 +76,49 @@ class MambaMemory(_ScanMemory):
             ys.append((h * Cs[:, t, None, :]).sum(-1))
         y = torch.stack(ys, dim=1) + u * self.D
         return self.out_proj(y * F.silu(z))
+
+
+@register_attention("merged")
+class TokenMergingMemory(MemoryAttention):
+    """A fixed budget of k memory slots kept by merging (MemoryVLA-like token merging): entries are
+    appended in time order, and whenever there are more than k the two temporally adjacent slots whose
+    keys are most alike (cosine) are merged into their count-weighted mean. A query attends densely to
+    the merged slots of its own past and to its own tokens. The merge depends only on the entries, so
+    the parallel pass (snapshots at each query's prefix) and streaming (all entries so far) agree."""
+
+    def _merged(self, k: torch.Tensor, v: torch.Tensor, prefixes: list[int]) -> dict[int, tuple]:
+        """k, v (H, N, dh) of one episode -> {prefix length: (keys (H, m, dh), values (H, m, dh))}."""
+        keys, vals, counts, out = [], [], [], {}
+        wanted = set(prefixes)
+        for n in range(k.shape[1]):
+            keys.append(k[:, n])
+            vals.append(v[:, n])
+            counts.append(1.0)
+            while len(keys) > self.k:
+                K_ = F.normalize(torch.stack(keys, 0).flatten(1), dim=-1)  # (m, H * dh)
+                sim = (K_[:-1] * K_[1:]).sum(-1)
+                i = int(sim.argmax())
+                a, b = counts[i], counts[i + 1]
+                keys[i] = (a * keys[i] + b * keys[i + 1]) / (a + b)
+                vals[i] = (a * vals[i] + b * vals[i + 1]) / (a + b)
+                counts[i] = a + b
+                del keys[i + 1], vals[i + 1], counts[i + 1]
+            if n + 1 in wanted:
+                out[n + 1] = (torch.stack(keys, 1), torch.stack(vals, 1))
+        return out
+
+    def attend(self, q, k_own, v_own, own_mask, mem_k, mem_v, memory_mask):
+        B, H, Lq, dh = q.shape
+        seen = memory_mask.expand(B, -1, -1).sum(-1)  # (B, Lq): each query's past is a prefix
+        y = torch.zeros_like(q)
+        for b in range(B):
+            lengths = seen[b].tolist()
+            snaps = self._merged(mem_k[b], mem_v[b], [n for n in set(lengths) if n > 0])
+            for n in set(lengths):
+                rows = torch.nonzero(seen[b] == n).flatten()
+                kk, vv = (k_own[b], v_own[b]) if n == 0 else (
+                    torch.cat([snaps[n][0], k_own[b]], 1), torch.cat([snaps[n][1], v_own[b]], 1))
+                m = 0 if n == 0 else snaps[n][0].shape[1]
+                mask = torch.cat([torch.ones(len(rows), m, dtype=torch.bool, device=q.device), own_mask[rows]], dim=-1)
+                y[b, :, rows] = F.scaled_dot_product_attention(q[b, :, rows], kk, vv, attn_mask=mask)
+        return y

@@ -62,5 +62,6 @@ for _name in ("window", "strided", "hierarchical", "gated"):
 register_policy("smt", attention="pooled", use_memory=True)
 register_policy("lstm", attention="lstm", use_memory=True)
 register_policy("mamba", attention="mamba", use_memory=True)
+register_policy("token_merging", attention="merged", use_memory=True, k=16)  # a budget of 16 merged slots
 register_policy("transformer_xl", attention="none", use_memory=True, window=48)
 register_policy("hand_designed", attention="full", use_memory=True, keyframes_only=True)
