@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -32,12 +34,12 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def episodes(data):
     cache = build_cache(data, build_backbone("efficientnet_lite0", None), progress=False)
-    return load_episodes(data, cache, 8, 48, oracle=True, keyframes=True), cache
+    return load_episodes(data, cache, 8, 48, oracle=True, keyframes=True, objects=True), cache
 
 
 def test_every_paper_baseline_is_registered():
     expected = {"halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle", "window", "strided",
-                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed", "token_merging"}
+                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed", "token_merging", "sam2act_pp"}
     assert expected <= set(policy_names())
 
 
@@ -46,6 +48,8 @@ def test_policy_loss_falls_and_it_runs_in_closed_loop(name, data, episodes, tmp_
     eps, cache = episodes
     torch.manual_seed(0)
     cfg = policy_config(name, "quick", feature_dim=cache.feature_dim, n_tokens=cache.n_tokens, **TINY)
+    if cfg.object_memory:  # training reads the number of annotated objects from the data
+        cfg = dataclasses.replace(cfg, num_objects=eps[0].objects.shape[2])
     model = HaloPolicy(cfg)
     model.set_normalization(**normalization_stats(eps))
     batch = make_batch(eps, np.random.default_rng(0), cfg.stride, cfg.horizon, 6)

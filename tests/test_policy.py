@@ -251,3 +251,28 @@ def test_token_merging_keeps_k_slots_and_merges_the_most_similar_neighbours():
     assert keys.shape[1] == 2  # entries 0 and 1 (alike) merged, entry 2 kept
     torch.testing.assert_close(vals[0, 0], torch.tensor([2.0, 0, 0, 0]))
     torch.testing.assert_close(vals[0, 1], v[0, 2])
+
+
+def test_object_centric_memory_streams_like_the_parallel_pass():
+    """sam2act_pp: the memory's camera entries come from object centres, not image features; changing
+    a past frame's image features (outside the local window's reach) changes nothing."""
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(attention="full", object_memory=True, num_objects=3)).eval()
+    policy.set_normalization(torch.zeros(A), torch.ones(A), torch.zeros(P), torch.ones(P))
+    batch = random_episode_batch()
+    F_ = batch[K.PROPRIO].shape[1]
+    batch[K.OBJECTS] = torch.rand(2, F_, C, 3, 3)
+    with torch.no_grad():
+        parallel = parallel_readouts(policy, batch)
+    policy.reset()
+    for s in range(F_):
+        obs = {K.FEATURES: batch[K.FEATURES][:1, s], K.PROPRIO: batch[K.PROPRIO][:1, s],
+               K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1], K.OBJECTS_NOW: batch[K.OBJECTS][:1, s],
+               K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][:1, s - 1] if s else None}
+        torch.testing.assert_close(policy.predict_action_chunk(obs)[0], parallel[0, s], atol=2e-5, rtol=1e-4)
+    changed = dict(batch)
+    changed[K.FEATURES] = batch[K.FEATURES].clone()
+    changed[K.FEATURES][:, 0] += 5.0  # frame 0's images: only ever a query's own observation
+    with torch.no_grad():
+        again = parallel_readouts(policy, changed)
+    torch.testing.assert_close(again[:, 1:], parallel[:, 1:])

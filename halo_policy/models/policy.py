@@ -67,6 +67,10 @@ class PolicyConfig:
     # the `hand_designed` memory: retrieval sees only keyframe entries (envs/keyframes.py); the local
     # layers still see the recent window
     keyframes_only: bool = False
+    # the `sam2act_pp` memory: camera entries hold the annotated objects' centres and visibility
+    # (envs/object_centres.py) instead of image features; training sets num_objects from the data
+    object_memory: bool = False
+    num_objects: int = 0
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -156,6 +160,11 @@ class HaloPolicy(nn.Module):
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
         self.readout = nn.Parameter(torch.randn(d) * 0.02)
         self.oracle_proj = nn.Linear(c.oracle_dim, d) if c.oracle_dim else None
+        self.object_mlp = None
+        if c.object_memory:
+            if c.num_objects < 1:
+                raise ValueError("PolicyConfig.object_memory needs num_objects >= 1 (training sets it from the data)")
+            self.object_mlp = nn.Sequential(nn.Linear(3 * c.num_objects, d), nn.GELU(), nn.Linear(d, d))
         attention = c.attention if c.use_memory else "none"
         self.backbone = MemoryTransformer(d, c.n_heads, c.n_local_layers, c.n_retrieval_layers, c.window,
                                           attention, c.k, c.dropout)
@@ -203,6 +212,11 @@ class HaloPolicy(nn.Module):
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 
+    def embed_object_entries(self, objects, proprio, steps):
+        """objects (..., C, O, 3) centres and visibility, proprio (..., P), steps (...) -> (..., C, d)."""
+        extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
+        return self.object_mlp(objects.flatten(-2)) + extra[..., None, :] + self.entry_type[:self.config.num_cameras]
+
     def embed_actions(self, actions, steps):
         """actions (..., stride, A) executed after an observation, steps (...) -> (..., d)."""
         flat = self._norm(actions, "action").flatten(-2)
@@ -232,7 +246,12 @@ class HaloPolicy(nn.Module):
         feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
         B, Fr = proprio.shape[:2]
         frame_steps = (torch.arange(Fr, device=proprio.device) * c.stride).expand(B, Fr)
-        emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
+        if c.object_memory:
+            if K.OBJECTS not in batch:
+                raise ValueError(f"policy {c.policy!r} needs object centres ({K.OBJECTS!r} in the batch)")
+            emb = self.embed_object_entries(batch[K.OBJECTS], proprio, frame_steps)  # (B, F, C, d)
+        else:
+            emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
@@ -337,7 +356,12 @@ class HaloPolicy(nn.Module):
         obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
-        self._pending_obs = obs_emb
+        if c.object_memory:  # what enters the memory at the next query: this frame's objects
+            if K.OBJECTS_NOW not in obs:
+                raise ValueError(f"policy {c.policy!r} needs obs[{K.OBJECTS_NOW!r}]: the objects' centres now")
+            self._pending_obs = self.embed_object_entries(obs[K.OBJECTS_NOW], obs[K.PROPRIO], steps)
+        else:
+            self._pending_obs = obs_emb
         self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None
         self._step += c.stride
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean

@@ -10,6 +10,8 @@
   (an LSTM; a pure-PyTorch selective state-space scan) instead of attention (models/recurrent.py).
 - `hand_designed`: MemER-like keyframes: full attention, but the retrieval layers see only entries of
   keyframes chosen by a rule (a change in the objects seen, or a task event; envs/keyframes.py).
+- `sam2act_pp`: object-centric memory: the camera entries hold the annotated objects' box centres
+  and visibility per camera (envs/object_centres.py) instead of image features; full attention.
 - `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
   attend to the cached states of the last two segments (16 strides) of entries.
 - Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the
@@ -65,3 +67,4 @@ register_policy("mamba", attention="mamba", use_memory=True)
 register_policy("token_merging", attention="merged", use_memory=True, k=16)  # a budget of 16 merged slots
 register_policy("transformer_xl", attention="none", use_memory=True, window=48)
 register_policy("hand_designed", attention="full", use_memory=True, keyframes_only=True)
+register_policy("sam2act_pp", attention="full", use_memory=True, object_memory=True)
