@@ -144,19 +144,13 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
     from tqdm import tqdm
 
     from halo_policy.data.store import DatasetStore
-    from halo_policy.eval.runner import (EvalSpec, _backbone_fields, _Context, _data_config, load_backbone,
-                                         weights_file)
-    from halo_policy.train.checkpoint import load_policy
+    from halo_policy.eval.runner import EvalSpec, _backbone_fields, _Context, load_backbone, load_run
 
     for name, value in (("episodes", episodes), ("workers", workers)):
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     t0 = time.perf_counter()
-    policy, config = load_policy(run_dir, weights_file(weights))
-    dcfg = _data_config(config, run_dir)
-    if task is not None and task != dcfg["task"]:
-        raise ValueError(f"run {run_dir} was trained on {dcfg['task']!r}, not {task!r}")
-    task = dcfg["task"]
+    policy, config, dcfg, task = load_run(run_dir, task, weights)
     data_dir = Path(data if data is not None else dcfg.get("dir", ""))
     if not (data_dir / "episodes").is_dir():
         raise ValueError(f"no demonstrations at {data_dir!s}: give the dataset with --data")

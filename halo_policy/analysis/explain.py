@@ -148,15 +148,10 @@ def explain(run_dir, seed: int, task: str | None = None, out=None, weights: str 
     (default RUN/explain/seed_S). Returns the JSON-able result (also written as explain.json)."""
     from halo_policy.data.store import write_json
     from halo_policy.envs.base import CAMERAS
-    from halo_policy.eval.runner import EvalSpec, _backbone_fields, _Context, _data_config, run_episode, weights_file
-    from halo_policy.train.checkpoint import load_policy
+    from halo_policy.eval.runner import EvalSpec, _backbone_fields, _Context, load_run, run_episode
 
     t0 = time.perf_counter()
-    policy, config = load_policy(run_dir, weights_file(weights))
-    dcfg = _data_config(config, run_dir)
-    if task is not None and task != dcfg["task"]:
-        raise ValueError(f"run {run_dir} was trained on {dcfg['task']!r}, not {task!r}")
-    task = dcfg["task"]
+    policy, config, dcfg, task = load_run(run_dir, task, weights)
     if not policy.config.use_memory:
         raise ValueError(f"run {run_dir} has no memory ({policy.config.policy}): there is nothing retrieved to show")
     out = Path(out) if out is not None else Path(run_dir) / "explain" / f"seed_{seed}"

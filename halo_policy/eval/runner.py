@@ -80,6 +80,17 @@ def _data_config(config: dict, run_dir) -> dict:
     return data
 
 
+def load_run(run_dir, task: str | None = None, weights: str = "last"):
+    """(policy, config, data section, task) of a run; a `task` other than the run's is refused."""
+    from halo_policy.train.checkpoint import load_policy
+
+    policy, config = load_policy(run_dir, weights_file(weights))
+    data = _data_config(config, run_dir)
+    if task is not None and task != data["task"]:
+        raise ValueError(f"run {run_dir} was trained on {data['task']!r}, not {task!r}; use {data['task']!r}")
+    return policy, config, data, data["task"]
+
+
 def _backbone_fields(data: dict) -> tuple[str, str | None]:
     bb = data["backbone"]
     if isinstance(bb, str):
@@ -338,7 +349,6 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     from tqdm import tqdm
 
     from halo_policy.envs.registry import get_spec
-    from halo_policy.train.checkpoint import load_policy
 
     for name, value in (("episodes", episodes), ("workers", workers)):
         if value < 1:
@@ -352,11 +362,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     if base < 0:
         raise ValueError(f"seed must be >= 0, got {base}")
 
-    policy, config = load_policy(run_dir, weights_file(weights))
-    data = _data_config(config, run_dir)
-    run_task = data["task"]
-    if task is not None and task != run_task:
-        raise ValueError(f"run {run_dir} was trained on {run_task!r}, not {task!r}; evaluate it on {run_task!r}")
+    policy, config, data, run_task = load_run(run_dir, task, weights)
     get_spec(run_task)
     seeds = [base + i for i in range(episodes)]
     train = data.get("train_seeds")
