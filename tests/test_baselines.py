@@ -34,22 +34,24 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def episodes(data):
     cache = build_cache(data, build_backbone("efficientnet_lite0", None), progress=False)
-    return load_episodes(data, cache, 8, 48, oracle=True, keyframes=True, objects=True), cache
+    return {kind: load_episodes(data, cache, 8, 48, oracle=True, keyframes=True, memory_input=kind)
+            for kind in ("images", "objects", "text")}, cache
 
 
 def test_every_paper_baseline_is_registered():
     expected = {"halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle", "window", "strided",
-                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed", "token_merging", "sam2act_pp"}
+                "hierarchical", "gated", "smt", "transformer_xl", "lstm", "mamba", "hand_designed", "token_merging", "sam2act_pp", "remember"}
     assert expected <= set(policy_names())
 
 
 @pytest.mark.parametrize("name", policy_names())
 def test_policy_loss_falls_and_it_runs_in_closed_loop(name, data, episodes, tmp_path):
-    eps, cache = episodes
+    by_kind, cache = episodes
     torch.manual_seed(0)
     cfg = policy_config(name, "quick", feature_dim=cache.feature_dim, n_tokens=cache.n_tokens, **TINY)
-    if cfg.object_memory:  # training reads the number of annotated objects from the data
-        cfg = dataclasses.replace(cfg, num_objects=eps[0].objects.shape[2])
+    eps = by_kind[cfg.memory_input]
+    if cfg.memory_input != "images":  # training reads the vectors' size from the data
+        cfg = dataclasses.replace(cfg, memory_input_dim=eps[0].memory_input.shape[2])
     model = HaloPolicy(cfg)
     model.set_normalization(**normalization_stats(eps))
     batch = make_batch(eps, np.random.default_rng(0), cfg.stride, cfg.horizon, 6)
@@ -86,3 +88,15 @@ def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
         np.testing.assert_array_equal(np.stack(live), np.stack(stored))
         assert np.stack(live).shape[1] == ORACLE_DIM
         assert len({tuple(x) for x in live}) > 1 or task_id == "RetrieveObject-v0"  # counts and clocks move
+
+
+def test_sentence_encoder_reproduces_all_minilm_l6_v2():
+    """The plain-PyTorch MiniLM gives sentence-transformers' documented similarity for this pair."""
+    from halo_policy.models.sentence import sentence_encoder
+
+    v = sentence_encoder().encode(["A man is eating food.", "A man is eating a piece of bread.",
+                                   "A man is riding a horse."])
+    assert v.shape == (3, 384)
+    torch.testing.assert_close(v.norm(dim=1), torch.ones(3))
+    sim = v @ v.T
+    assert abs(float(sim[0, 1]) - 0.7553) < 2e-3 and float(sim[0, 2]) < 0.3

@@ -257,17 +257,17 @@ def test_object_centric_memory_streams_like_the_parallel_pass():
     """sam2act_pp: the memory's camera entries come from object centres, not image features; changing
     a past frame's image features (outside the local window's reach) changes nothing."""
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(attention="full", object_memory=True, num_objects=3)).eval()
+    policy = HaloPolicy(tiny_config(attention="full", memory_input="objects", memory_input_dim=9)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A), torch.zeros(P), torch.ones(P))
     batch = random_episode_batch()
     F_ = batch[K.PROPRIO].shape[1]
-    batch[K.OBJECTS] = torch.rand(2, F_, C, 3, 3)
+    batch[K.MEMORY_INPUT] = torch.rand(2, F_, C, 9)
     with torch.no_grad():
         parallel = parallel_readouts(policy, batch)
     policy.reset()
     for s in range(F_):
         obs = {K.FEATURES: batch[K.FEATURES][:1, s], K.PROPRIO: batch[K.PROPRIO][:1, s],
-               K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1], K.OBJECTS_NOW: batch[K.OBJECTS][:1, s],
+               K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1], K.MEMORY_INPUT_NOW: batch[K.MEMORY_INPUT][:1, s],
                K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][:1, s - 1] if s else None}
         torch.testing.assert_close(policy.predict_action_chunk(obs)[0], parallel[0, s], atol=2e-5, rtol=1e-4)
     changed = dict(batch)

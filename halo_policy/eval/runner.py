@@ -145,8 +145,8 @@ class ClosedLoopAgent:
             warm["oracle"] = np.zeros(c.oracle_dim, np.float32)
         if self.uses_keyframes:
             warm["keyframe"] = True
-        if self.uses_objects:
-            warm["objects"] = np.zeros((len(CAMERAS), c.num_objects, 3), np.float32)
+        if self.uses_memory_input:
+            warm["memory_input"] = np.zeros((len(CAMERAS), c.memory_input_dim), np.float32)
         self.query(warm, "warm up", None)
         self.policy.reset()
 
@@ -155,8 +155,8 @@ class ClosedLoopAgent:
         return self.policy.config.oracle_dim > 0
 
     @property
-    def uses_objects(self) -> bool:
-        return self.policy.config.object_memory
+    def uses_memory_input(self) -> bool:
+        return self.policy.config.memory_input != "images"
 
     @property
     def uses_keyframes(self) -> bool:
@@ -181,8 +181,8 @@ class ClosedLoopAgent:
             batch[K.ORACLE] = torch.as_tensor(obs["oracle"], dtype=torch.float32, device=self.device)[None]
         if "keyframe" in obs:
             batch[K.KEYFRAME] = torch.tensor([bool(obs["keyframe"])], device=self.device)
-        if "objects" in obs:
-            batch[K.OBJECTS_NOW] = torch.as_tensor(obs["objects"], dtype=torch.float32, device=self.device)[None]
+        if "memory_input" in obs:
+            batch[K.MEMORY_INPUT_NOW] = torch.as_tensor(obs["memory_input"], dtype=torch.float32, device=self.device)[None]
         chunk = self.policy.predict_action_chunk(batch)[0].detach().cpu().numpy().astype(np.float64)
         actions = np.clip(self._blend(chunk, first=actions_since is None), -1.0, 1.0).astype(np.float32)
         t2 = time.perf_counter()
@@ -220,8 +220,8 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     encode_ms, infer_ms = [], []
     since, step, done = None, 0, False
     keyframe = None
-    if agent.uses_objects:
-        from halo_policy.envs.object_centres import object_centres
+    if agent.uses_memory_input:
+        from halo_policy.models.memory_inputs import memory_vectors
     if agent.uses_keyframes:
         from halo_policy.envs.keyframes import KeyframeTracker
 
@@ -232,12 +232,14 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
                 frames[cam].append(obs[cam])
         if agent.uses_oracle:  # the privileged hidden variable, as the stored episodes give it in training
             obs = obs | {"oracle": env.task.oracle_features(step)}
-        if keyframe is not None or agent.uses_objects:  # annotation-based inputs, as on the stored episodes
+        if keyframe is not None or agent.uses_memory_input:  # annotation-based inputs, as on the stored episodes
             boxes, pixels, _ = env.frame_annotations()
             if keyframe is not None:
                 obs = obs | {"keyframe": keyframe(pixels, step, [e.step for e in env.task.events])}
-            if agent.uses_objects:
-                obs = obs | {"objects": object_centres(boxes, pixels, env.image_size)}
+            if agent.uses_memory_input:
+                obs = obs | {"memory_input": memory_vectors(agent.policy.config.memory_input, env.task.name,
+                                                            env.object_names, boxes[None], pixels[None],
+                                                            env.image_size)[0]}
         chunk, enc, inf = agent.query(obs, instruction, since)
         encode_ms.append(enc)
         infer_ms.append(inf)

@@ -13,8 +13,8 @@ QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
 TARGET_MASK = "target_mask"  # (B, Q, H) bool, False past the episode's end or on padding
-OBJECTS = "objects"  # (B, F, C, O, 3) object centres and visibility per frame (sam2act_pp, envs/object_centres.py)
-OBJECTS_NOW = "objects_now"  # closed loop: (B, C, O, 3) the same for the current observation
+MEMORY_INPUT = "memory_input"  # (B, F, C, M) per-camera vectors in place of image features (models/memory_inputs.py)
+MEMORY_INPUT_NOW = "memory_input_now"  # closed loop: (B, C, M) the same for the current observation
 FRAME_KEY = "frame_key"  # (B, F) bool: the frame is a keyframe (hand_designed memory, envs/keyframes.py)
 KEYFRAME = "keyframe"  # closed loop: (B,) bool, the current observation is a keyframe
 QUERY_ORACLE = "query_oracle"  # (B, Q, O) the privileged hidden variable at each query (oracle policy)

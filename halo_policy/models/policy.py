@@ -67,10 +67,11 @@ class PolicyConfig:
     # the `hand_designed` memory: retrieval sees only keyframe entries (envs/keyframes.py); the local
     # layers still see the recent window
     keyframes_only: bool = False
-    # the `sam2act_pp` memory: camera entries hold the annotated objects' centres and visibility
-    # (envs/object_centres.py) instead of image features; training sets num_objects from the data
-    object_memory: bool = False
-    num_objects: int = 0
+    # what the memory's camera entries hold: "images" (the backbone's features), or per-camera vectors
+    # from the annotations (models/memory_inputs.py): "objects" (sam2act_pp), "text" (remember);
+    # training sets memory_input_dim from the data
+    memory_input: str = "images"
+    memory_input_dim: int = 0
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -88,6 +89,8 @@ class PolicyConfig:
         if any(not 0 <= i < self.action_dim for i in self.binary_actions):
             raise ValueError(f"PolicyConfig.binary_actions {self.binary_actions} must index the {self.action_dim} "
                              "action dims")
+        if self.memory_input not in ("images", "objects", "text"):
+            raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -160,11 +163,12 @@ class HaloPolicy(nn.Module):
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
         self.readout = nn.Parameter(torch.randn(d) * 0.02)
         self.oracle_proj = nn.Linear(c.oracle_dim, d) if c.oracle_dim else None
-        self.object_mlp = None
-        if c.object_memory:
-            if c.num_objects < 1:
-                raise ValueError("PolicyConfig.object_memory needs num_objects >= 1 (training sets it from the data)")
-            self.object_mlp = nn.Sequential(nn.Linear(3 * c.num_objects, d), nn.GELU(), nn.Linear(d, d))
+        self.entry_mlp = None
+        if c.memory_input != "images":
+            if c.memory_input_dim < 1:
+                raise ValueError(f"PolicyConfig.memory_input={c.memory_input!r} needs memory_input_dim >= 1 "
+                                 "(training sets it from the data)")
+            self.entry_mlp = nn.Sequential(nn.Linear(c.memory_input_dim, d), nn.GELU(), nn.Linear(d, d))
         attention = c.attention if c.use_memory else "none"
         self.backbone = MemoryTransformer(d, c.n_heads, c.n_local_layers, c.n_retrieval_layers, c.window,
                                           attention, c.k, c.dropout)
@@ -212,10 +216,10 @@ class HaloPolicy(nn.Module):
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 
-    def embed_object_entries(self, objects, proprio, steps):
-        """objects (..., C, O, 3) centres and visibility, proprio (..., P), steps (...) -> (..., C, d)."""
+    def embed_memory_inputs(self, vectors, proprio, steps):
+        """vectors (..., C, M) (models/memory_inputs.py), proprio (..., P), steps (...) -> (..., C, d)."""
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
-        return self.object_mlp(objects.flatten(-2)) + extra[..., None, :] + self.entry_type[:self.config.num_cameras]
+        return self.entry_mlp(vectors) + extra[..., None, :] + self.entry_type[:self.config.num_cameras]
 
     def embed_actions(self, actions, steps):
         """actions (..., stride, A) executed after an observation, steps (...) -> (..., d)."""
@@ -246,10 +250,10 @@ class HaloPolicy(nn.Module):
         feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
         B, Fr = proprio.shape[:2]
         frame_steps = (torch.arange(Fr, device=proprio.device) * c.stride).expand(B, Fr)
-        if c.object_memory:
-            if K.OBJECTS not in batch:
-                raise ValueError(f"policy {c.policy!r} needs object centres ({K.OBJECTS!r} in the batch)")
-            emb = self.embed_object_entries(batch[K.OBJECTS], proprio, frame_steps)  # (B, F, C, d)
+        if self.entry_mlp is not None:
+            if K.MEMORY_INPUT not in batch:
+                raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
+            emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
             emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
         if c.action_entries:
@@ -356,10 +360,10 @@ class HaloPolicy(nn.Module):
         obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
-        if c.object_memory:  # what enters the memory at the next query: this frame's objects
-            if K.OBJECTS_NOW not in obs:
-                raise ValueError(f"policy {c.policy!r} needs obs[{K.OBJECTS_NOW!r}]: the objects' centres now")
-            self._pending_obs = self.embed_object_entries(obs[K.OBJECTS_NOW], obs[K.PROPRIO], steps)
+        if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
+            if K.MEMORY_INPUT_NOW not in obs:
+                raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
+            self._pending_obs = self.embed_memory_inputs(obs[K.MEMORY_INPUT_NOW], obs[K.PROPRIO], steps)
         else:
             self._pending_obs = obs_emb
         self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None

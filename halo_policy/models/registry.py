@@ -12,6 +12,8 @@
   keyframes chosen by a rule (a change in the objects seen, or a task event; envs/keyframes.py).
 - `sam2act_pp`: object-centric memory: the camera entries hold the annotated objects' box centres
   and visibility per camera (envs/object_centres.py) instead of image features; full attention.
+- `remember`: a memory of text: each camera entry is the stage-1 VQA text of what the camera saw,
+  embedded by all-MiniLM-L6-v2 (models/memory_inputs.py); full attention.
 - `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
   attend to the cached states of the last two segments (16 strides) of entries.
 - Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the
@@ -67,4 +69,5 @@ register_policy("mamba", attention="mamba", use_memory=True)
 register_policy("token_merging", attention="merged", use_memory=True, k=16)  # a budget of 16 merged slots
 register_policy("transformer_xl", attention="none", use_memory=True, window=48)
 register_policy("hand_designed", attention="full", use_memory=True, keyframes_only=True)
-register_policy("sam2act_pp", attention="full", use_memory=True, object_memory=True)
+register_policy("sam2act_pp", attention="full", use_memory=True, memory_input="objects")
+register_policy("remember", attention="full", use_memory=True, memory_input="text")

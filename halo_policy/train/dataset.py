@@ -38,7 +38,7 @@ class EpisodeArrays:
     vqa: list = field(default_factory=list)
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
-    objects: np.ndarray | None = None  # (F, C, O, 3) envs/object_centres.py (sam2act_pp policy)
+    memory_input: np.ndarray | None = None  # (F, C, M) models/memory_inputs.py (sam2act_pp, remember)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -52,7 +52,7 @@ class EpisodeArrays:
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
-                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, objects: bool = False):
+                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images"):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
     `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
     store = DatasetStore(data_dir)
@@ -74,7 +74,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             success = bool(ep.success)
             oracle_feats = _oracle_features(path, ep, frame_steps) if oracle else None
             keys = _keyframes(path, ep, frame_steps) if keyframes else None
-            centres = _object_centres(path, ep) if objects else None
+            vectors = _memory_input(path, ep, memory_input) if memory_input != "images" else None
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -86,7 +86,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats, keyframes=keys, objects=centres))
+                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
@@ -102,13 +102,13 @@ def _oracle_features(path, ep, frame_steps) -> np.ndarray:
     return np.stack([task.oracle_features(int(s)) for s in frame_steps]).astype(np.float32)
 
 
-def _object_centres(path, ep) -> np.ndarray:
-    from halo_policy.envs.object_centres import object_centres
+def _memory_input(path, ep, kind: str) -> np.ndarray:
+    from halo_policy.models.memory_inputs import memory_vectors
 
     boxes, pixels = ep.read("object_boxes"), ep.read("object_pixels")
     if boxes.size == 0:
-        raise ValueError(f"{path}: the episode has no object annotations, which the object-centric memory reads")
-    return object_centres(boxes, pixels, int(ep.meta.get("image_size", 64)))
+        raise ValueError(f"{path}: the episode has no object annotations, which the {kind!r} memory input reads")
+    return memory_vectors(kind, ep.task, ep.object_names, boxes, pixels, int(ep.meta.get("image_size", 64)))
 
 
 def _keyframes(path, ep, frame_steps) -> np.ndarray:
@@ -198,11 +198,11 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
-    if all(e.objects is not None for e in episodes):
-        objs = np.zeros((B, Fm, *episodes[0].objects.shape[1:]), np.float32)
+    if all(e.memory_input is not None for e in episodes):
+        vec = np.zeros((B, Fm, *episodes[0].memory_input.shape[1:]), np.float32)
         for b, e in enumerate(episodes):
-            objs[b, :e.num_frames] = e.objects[e.memory_frames]
-        batch[K.OBJECTS] = torch.from_numpy(objs)
+            vec[b, :e.num_frames] = e.memory_input[e.memory_frames]
+        batch[K.MEMORY_INPUT] = torch.from_numpy(vec)
     if all(e.keyframes is not None for e in episodes):
         keys = np.zeros((B, Fm), bool)
         for b, e in enumerate(episodes):

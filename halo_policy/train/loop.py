@@ -189,13 +189,13 @@ def train(spec: TrainSpec) -> dict:
                  for k in range(cfg.augment_copies)]
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
-                             keyframes=policy_cfg.keyframes_only, objects=policy_cfg.object_memory)
+                             keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
                  "binary_actions": binary_action_dims(episodes)}
-        if policy_cfg.object_memory:
-            found["num_objects"] = int(episodes[0].objects.shape[2])
+        if policy_cfg.memory_input != "images":
+            found["memory_input_dim"] = int(episodes[0].memory_input.shape[2])
         policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
                                                          if k not in spec.policy_overrides})
     vocab = None

@@ -99,11 +99,16 @@ class EpisodeDescription:
         lines = []
         for f in range(self.num_frames):
             parts = [f"frame {f} (step {int(self.frame_steps[f])})"]
-            for c, cam in enumerate(self.cameras):
-                seen = [f"{names[o]} {format_box(self.boxes[f, c, o])}" for o in np.flatnonzero(self.visible[f, c])]
-                parts.append(f"{cam}: {', '.join(seen) if seen else 'none'}")
+            parts += [camera_text(cam, names, self.boxes[f, c], self.visible[f, c]) for c, cam in enumerate(self.cameras)]
             lines.append(" | ".join(parts))
         return "\n".join(lines)
+
+
+def camera_text(camera: str, names: list[str], boxes, visible) -> str:
+    """``agentview: cover 0 [18, 21, 26, 31], red block [30, 22, 35, 27]`` (or ``...: none``): what one
+    camera sees in one frame; `names` are the objects' words, `boxes` (O, 4), `visible` (O,)."""
+    seen = [f"{names[o]} {format_box(boxes[o])}" for o in np.flatnonzero(visible)]
+    return f"{camera}: {', '.join(seen) if seen else 'none'}"
 
 
 def format_box(box) -> str:
