@@ -14,14 +14,11 @@ episodes. The paper found 0.06 for top-k against 0.07 for full attention.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 KIND = "halo.drift"
 
@@ -84,17 +81,6 @@ def bootstrap_interval(policy_eps: list[np.ndarray], expert_eps: list[np.ndarray
 
 
 # --- rollouts from the demonstrations' initial states ----------------------------------------------
-_CTX = None
-
-
-def _init(spec) -> None:
-    from halo_policy.eval.runner import _Context
-
-    torch.set_num_threads(1)  # one thread per worker, as in evaluation
-    global _CTX
-    _CTX = _Context(spec)
-
-
 def _same_initial_state(env, seed: int, proprio0: np.ndarray, positions0: np.ndarray) -> bool:
     obs, _ = env.reset(seed=int(seed))
     return bool(np.allclose(obs["proprio"], proprio0, atol=1e-5)
@@ -108,11 +94,6 @@ def _rollout(ctx, job: dict) -> dict:
     res = run_episode(ctx.agent, ctx.env, job["seed"], keep_actions=True)
     return {"seed": job["seed"], "same_initial_state": same, "actions": res.pop("actions"),
             **{k: res[k] for k in ("success", "decision_correct", "failure", "steps")}}
-
-
-def _worker_rollout(job: dict) -> dict:
-    assert _CTX is not None, "worker not initialised"
-    return _rollout(_CTX, job)
 
 
 def _demonstrations(store, config: dict, episodes: int, task: str) -> list[dict]:
@@ -144,7 +125,7 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
     from tqdm import tqdm
 
     from halo_policy.data.store import DatasetStore
-    from halo_policy.eval.runner import EvalSpec, _backbone_fields, _Context, load_backbone, load_run
+    from halo_policy.eval.runner import EvalSpec, _backbone_fields, load_backbone, load_run, run_jobs
 
     for name, value in (("episodes", episodes), ("workers", workers)):
         if value < 1:
@@ -159,28 +140,9 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
     spec = EvalSpec(run_dir=str(run_dir), task=task, preset=dcfg["preset"], image_size=int(dcfg["image_size"]),
                     backbone=name, backbone_weights=bb_weights, max_steps=max_steps, weights=weights)
     jobs = [{k: d[k] for k in ("seed", "proprio0", "positions0")} for d in demos]
-    results = []
     bar = tqdm(total=len(jobs), desc=f"drift {task}", unit="ep", disable=not progress, leave=False)
     try:
-        if workers == 1:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            ctx = None
-            try:
-                ctx = _Context(spec, policy, load_backbone(name, bb_weights))
-                for job in jobs:
-                    results.append(_rollout(ctx, job))
-                    bar.update()
-            finally:
-                if ctx is not None:
-                    ctx.close()
-                torch.set_num_threads(threads)
-        else:
-            with cf.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                        initializer=_init, initargs=(spec,)) as pool:
-                for res in pool.map(_worker_rollout, jobs):
-                    results.append(res)
-                    bar.update()
+        results = run_jobs(spec, _rollout, jobs, min(workers, len(jobs)), policy, load_backbone(name, bb_weights), bar)
     finally:
         bar.close()
 

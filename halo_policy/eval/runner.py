@@ -320,9 +320,48 @@ def _init_worker(spec: EvalSpec) -> None:
     _WORKER = _Context(spec)
 
 
-def _worker_episode(seed: int) -> dict[str, Any]:
+def _worker_call(fn, job):
     assert _WORKER is not None, "worker not initialised"
-    return _WORKER.episode(seed)
+    return fn(_WORKER, job)
+
+
+def _episode(ctx: _Context, seed: int) -> dict[str, Any]:
+    return ctx.episode(seed)
+
+
+def run_jobs(spec: EvalSpec, fn, jobs: list, workers: int, policy, backbone, bar) -> list:
+    """`fn(context, job)` for every job, in order: in this process (one torch thread) on `policy` and
+    `backbone`, or in `workers` spawned processes that each build their own context from `spec`.
+    `fn` must be a module-level function (it is pickled by name). Updates `bar` per finished job."""
+    results: dict[int, Any] = {}
+    if workers == 1:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        ctx = None
+        try:
+            ctx = _Context(spec, policy, backbone)
+            for i, job in enumerate(jobs):
+                results[i] = fn(ctx, job)
+                bar.update()
+        finally:
+            if ctx is not None:
+                ctx.close()
+            torch.set_num_threads(threads)
+        return [results[i] for i in range(len(jobs))]
+    # spawn: each worker makes its own rendering context; forking one is not safe
+    pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                  initargs=(spec,))
+    try:
+        futures = {pool.submit(_worker_call, fn, job): i for i, job in enumerate(jobs)}
+        for fut in cf.as_completed(futures):
+            results[futures[fut]] = fut.result()
+            bar.update()
+    except cf.BrokenExecutor as e:  # a worker crashed or its initializer raised
+        raise RuntimeError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error "
+                           f"in this process") from e
+    finally:  # on an error (or Ctrl-C) do not run the remaining jobs first
+        pool.shutdown(wait=True, cancel_futures=True)
+    return [results[i] for i in range(len(jobs))]
 
 
 # --- driver --------------------------------------------------------------------------------------
@@ -389,43 +428,14 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     backbone = load_backbone(name, backbone_weights)
     ClosedLoopAgent(policy, backbone, ensemble).check(spec.image_size)
     backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
-    results: dict[int, dict] = {}
     workers = min(workers, episodes)
     bar = tqdm(total=episodes, desc=f"eval {run_task}", unit="ep", disable=not progress, leave=False)
     try:
-        if workers == 1:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            ctx = None
-            try:
-                ctx = _Context(spec, policy, backbone)
-                for s in seeds:
-                    results[s] = ctx.episode(s)
-                    bar.update()
-            finally:
-                if ctx is not None:
-                    ctx.close()
-                torch.set_num_threads(threads)
-        else:
-            del policy, backbone  # each worker loads its own
-            # spawn: each worker makes its own rendering context; forking one is not safe
-            pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                          initargs=(spec,))
-            try:
-                futures = {pool.submit(_worker_episode, s): s for s in seeds}
-                for fut in cf.as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update()
-            except cf.BrokenExecutor as e:  # a worker crashed or its initializer raised
-                raise RuntimeError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error "
-                                   f"in this process") from e
-            finally:  # on an error (or Ctrl-C) do not run the remaining episodes first
-                pool.shutdown(wait=True, cancel_futures=True)
+        ordered = run_jobs(spec, _episode, seeds, workers, policy, backbone, bar)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
 
-    ordered = [results[s] for s in seeds]
     return {
         "run_dir": str(run_dir),
         "task": run_task,
