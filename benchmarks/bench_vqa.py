@@ -27,7 +27,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", nargs="*", default=None, help="dataset directories (default: collect quick ones)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task when collecting")
-    p.add_argument("--questions-per-episode", type=int, default=800)
+    p.add_argument("--questions-per-episode", type=int, default=None,
+                   help="query frames drawn per episode (default: the task's own, TaskProfile.offline_draws)")
     p.add_argument("--out", default="benchmarks/results/vqa.json")
     args = p.parse_args()
 

@@ -61,9 +61,9 @@ def _words(name: str) -> str:
     return re.sub(r"(\D)(\d+)$", r"\1 \2", name).strip("_").replace("_", " ")
 
 
-def _expected_frames(ep, spec, query_frame):
+def _expected_frames(ep, spec):
     steps, events = ep["steps"], ep["events"]
-    asked = steps[query_frame]
+    asked = steps[spec["frame"]]  # event_time: the query frame; phase: the frame it runs up to
     if spec["kind"] == "event_time":
         step = [e["step"] for e in events if e["name"] == spec["events"][0]][spec["occurrence"]]
         assert step <= asked, "an event_time pair asks about the future"
@@ -113,7 +113,10 @@ def check_pair(ep: dict, rec: VQARecord, min_pixels: int) -> None:
         assert stated == [_words(n) for n in names]
     elif kind in ("event_time", "phase"):
         a, b = (_ints(answer) * 2)[:2]
-        assert [a, b] == _expected_frames(ep, spec, rec.query_frame)
+        assert [a, b] == _expected_frames(ep, spec)
+    elif kind == "phase_length":
+        first, last = _expected_frames(ep, spec)
+        assert int(answer) == last - first + 1
     elif kind in ("left_right", "above_below"):
         axis = 0 if kind == "left_right" else 1
         d = centre(s, idx[0])[axis] - centre(s, idx[1])[axis]

@@ -46,7 +46,7 @@ from halo_policy.vqa.tasks import TaskProfile, event_words, profile_for, split_i
 
 VERDICTS = ("correct", "wrong", "hallucinated", "na")
 VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "hallucinated", "na": "N/A"}
-KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "box": "location", "boxes": "location",
+KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting", "box": "location", "boxes": "location",
                "events_so_far": "events", "event_time": "time_frame", "phase": "time_frame",
                "left_right": "relation", "above_below": "relation", "nearest": "relation"}
 IOU = 0.5
@@ -454,7 +454,11 @@ class Auditor:
         gt, p = self.gt, self.profile
         visual = re.search(r"visible|\bsee\b|\bseen\b|camera|in view", q)
         kind, truth = None, None
-        if not visual:
+        phase = self._phase(q)[0] if re.search(r"how many frames", q) else None
+        if phase is not None:
+            span = self._phase_span(phase, s)
+            kind, truth = "phase_length", 0 if span is None else span[1] - span[0] + 1
+        elif not visual:
             words = _keywords(q)
             best = (0, None)
             for phrase, names in p.counted.items():
@@ -542,16 +546,8 @@ class Auditor:
             phase_sure == event_sure and re.search(r"during|how long|\bwas the\b|\bwere the\b", q)))
         if prefer_phase:
             kind = "phase"
-            starts = [st for e, st in gt.events if e == phase.start]
-            ends = [st for e, st in gt.events if phase.end and e == phase.end]
-            if not starts:
-                raise _Hallucinated(f"asks when {phase.words!r}, which never happened", kind)
-            truth = None
-            if starts[0] <= gt.steps[t]:
-                first = min(i for i, st in enumerate(gt.steps) if st >= starts[0])
-                last = t if not ends or ends[0] > gt.steps[t] else max(
-                    (i for i, st in enumerate(gt.steps) if st < ends[0]), default=-1)
-                truth = [[first, last]] if first <= last else None
+            span = self._phase_span(phase, t)
+            truth = None if span is None else [span]
         elif event is not None:
             kind = "event_time"
             steps = [st for e, st in gt.events if e == event]
@@ -575,6 +571,21 @@ class Auditor:
         lo, hi = nums[0], (nums[1] if len(nums) > 1 else nums[0])
         ok = any(abs(lo - v[0]) <= FRAME_SLACK and abs(hi - v[1]) <= FRAME_SLACK for v in truth)
         return kind, truth_text, ok, "within a frame at each end" if ok else "other frames"
+
+
+    def _phase_span(self, phase, t: int) -> list[int] | None:
+        """[first, last] frame of `phase` up to frame t; None before it began (or if it lasted no frame)."""
+        gt = self.gt
+        starts = [st for e, st in gt.events if e == phase.start]
+        ends = [st for e, st in gt.events if phase.end and e == phase.end]
+        if not starts:
+            raise _Hallucinated(f"asks about the time {phase.words!r}, which never happened", "phase")
+        if starts[0] > gt.steps[t]:
+            return None
+        first = min(i for i, st in enumerate(gt.steps) if st >= starts[0])
+        last = t if not ends or ends[0] > gt.steps[t] else max(
+            (i for i, st in enumerate(gt.steps) if st < ends[0]), default=-1)
+        return [first, last] if first <= last else None
 
 
 class _Unanswerable(Exception):

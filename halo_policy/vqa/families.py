@@ -13,6 +13,7 @@ family         kind: what is asked                                             a
 =============  ==============================================================  ===========
 counting       visible_count: objects of a kind seen by a camera in frame s    count
                event_count: how many times an event had happened by frame s    count
+               phase_length: how many frames an interval had lasted by frame s count
 location       box: one object's box in frame s and camera c                   box
                boxes: the boxes of every object of a kind                      boxes
 events         events_so_far: the task events up to frame s                    events
@@ -34,11 +35,11 @@ from halo_policy.vqa.tasks import TaskProfile, event_words
 
 FAMILIES = ("counting", "location", "events", "time_frame", "relation")
 ANSWER_TYPES = {
-    "visible_count": "count", "event_count": "count", "box": "box", "boxes": "boxes",
+    "visible_count": "count", "event_count": "count", "phase_length": "count", "box": "box", "boxes": "boxes",
     "events_so_far": "events", "event_time": "frames", "phase": "frames",
     "left_right": "relation", "above_below": "relation", "nearest": "object",
 }
-EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_time", "phase"})
+EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_time", "phase", "phase_length"})
 NA = "N/A"
 BOX_IOU = 0.5  # a predicted box matches when its IoU with the true one is at least this
 RELATION_MARGIN = 3  # pixels between box centres for left/right or above/below to be asked
@@ -101,14 +102,16 @@ def truth(desc: EpisodeDescription, q: Question, frame: int | None = None) -> An
         if step is None or step > desc.step(s):
             return None  # not happened yet when asked
         return [desc.last_frame_at(step), desc.first_frame_at(step)]
-    if k == "phase":
+    if k in ("phase", "phase_length"):
         start = _occurrence_step(desc, q.events[0], 0)
         if start is None or start > desc.step(s):
             return None
         first = desc.first_frame_at(start)
         end = _occurrence_step(desc, q.events[1], 0) if len(q.events) > 1 else None
         last = s if end is None or end > desc.step(s) else desc.last_frame_at(end - 1)
-        return [first, last] if first <= last else None
+        if first > last:
+            return None
+        return [first, last] if k == "phase" else last - first + 1
     if k in ("left_right", "above_below"):
         a, b = q.objects
         if not (desc.is_visible(s, cam, a) and desc.is_visible(s, cam, b)):

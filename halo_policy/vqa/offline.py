@@ -10,6 +10,7 @@ filters those, as the paper's did).
 
 from __future__ import annotations
 
+import bisect
 import random
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,11 +40,12 @@ PHRASES: dict[str, tuple[str, ...]] = {
             "In frame {s}, what was the bounding box of the {obj} in the {cam} camera?"),
     "boxes": ("What were the locations of all the {cat} in frame {s} in the {cam} camera?",
               "Give the bounding boxes of all {cat} visible in the {cam} camera in frame {s}."),
+    "phase_length": ("By frame {s}, for how many frames {clause}?", "Up to frame {s}, for how many frames {clause}?"),
     "events_so_far": ("Which task events had happened up to frame {s}?",
                       "Describe the task events up until frame {s}.",
                       "What had happened in the task by frame {s}?"),
     "event_time": ("When did {clause}?", "In which frames did {clause}?", "Between which frames did {clause}?"),
-    "phase": ("During which frames {clause}, up to frame {t}?", "Up to frame {t}, in which frames {clause}?"),
+    "phase": ("During which frames {clause}, up to frame {s}?", "Up to frame {s}, in which frames {clause}?"),
     "left_right": ("In frame {s}, was the {a} to the left or to the right of the {b} in the {cam} camera?",
                    "In the {cam} camera in frame {s}, was the {a} left or right of the {b}?"),
     "above_below": ("In frame {s}, was the {a} above or below the {b} in the {cam} camera image?",
@@ -78,54 +80,64 @@ class _Sampler:
     def __init__(self, desc: EpisodeDescription, profile: TaskProfile, rng: random.Random) -> None:
         self.desc, self.profile, self.rng = desc, profile, rng
         self.groups = _groups(desc, profile)
+        self.group_stems = sorted(self.groups)
+        present = {e.name for e in desc.events}
+        self.phases = [p for p in profile.phases if p.start in present]
+        self.counted = list(profile.counted.values())
+        # (camera, object) -> the frames it is visible in, ascending (location questions aim at those)
+        self.seen = {(c, o): np.flatnonzero(desc.visible[:, ci, oi]).tolist()
+                     for ci, c in enumerate(desc.cameras) for oi, o in enumerate(desc.object_names)}
         self.draw: dict[str, Callable[[int], Question | None]] = {
             "counting": self._counting, "location": self._location, "events": self._events,
             "time_frame": self._time_frame, "relation": self._relation,
         }
 
     def pick(self, seq):
-        return seq[self.rng.randrange(len(seq))]
+        return seq[int(self.rng.random() * len(seq))]  # randrange's checks cost more than the draw
 
     def _camera(self) -> str:
         return self.pick(self.desc.cameras)
 
     def _frame_upto(self, t: int) -> int:
         """A frame s <= t, before t with probability PAST_BIAS: questions are about the past."""
-        return self.rng.randrange(t) if t and self.rng.random() < PAST_BIAS else self.rng.randrange(t + 1)
+        r = self.rng.random
+        return int(r() * t) if t and r() < PAST_BIAS else int(r() * (t + 1))
 
     def _counting(self, t: int) -> Question | None:
-        counted = list(self.profile.counted.items())
-        if counted and (not self.groups or self.rng.random() < 0.5):
-            what, names = self.pick(counted)
-            return Question("counting", "event_count", self._frame_upto(t), events=names)
-        if not self.groups:
+        kinds = [k for k, ok in (("event_count", self.counted), ("phase_length", self.phases),
+                                 ("visible_count", self.groups)) if ok]
+        if not kinds:
             return None
-        stem = self.pick(sorted(self.groups))
-        return Question("counting", "visible_count", self._frame_upto(t), self._camera(), self.groups[stem])
+        kind, s = self.pick(kinds), self._frame_upto(t)
+        if kind == "event_count":
+            return Question("counting", kind, s, events=self.pick(self.counted))
+        if kind == "phase_length":
+            p = self.pick(self.phases)
+            return Question("counting", kind, s, events=(p.start,) + ((p.end,) if p.end else ()))
+        return Question("counting", kind, s, self._camera(), self.groups[self.pick(self.group_stems)])
 
     def _location(self, t: int) -> Question | None:
         cam = self._camera()
         if self.groups and self.rng.random() < 0.3:
-            stem = self.pick(sorted(self.groups))
+            stem = self.pick(self.group_stems)
             return Question("location", "boxes", self._frame_upto(t), cam, self.groups[stem])
         name = self.pick(self.desc.object_names)
-        c, o = self.desc.camera_index(cam), self.desc.object_names.index(name)
-        seen = np.flatnonzero(self.desc.visible[: t + (t == 0 or self.rng.random() >= PAST_BIAS), c, o])
-        s = int(self.pick(seen)) if len(seen) and self.rng.random() < VISIBLE_BIAS else self._frame_upto(t)
+        frames = self.seen[cam, name]
+        seen = bisect.bisect_left(frames, t + (t == 0 or self.rng.random() >= PAST_BIAS))  # those before t (or <= t)
+        s = frames[int(self.rng.random() * seen)] if seen and self.rng.random() < VISIBLE_BIAS else self._frame_upto(t)
         return Question("location", "box", s, cam, (name,))
 
     def _events(self, t: int) -> Question | None:
         return Question("events", "events_so_far", self._frame_upto(t)) if self.desc.events else None
 
     def _time_frame(self, t: int) -> Question | None:
-        present = {e.name for e in self.desc.events}
-        phases = [p for p in self.profile.phases if p.start in present]
+        phases = self.phases
         if phases and self.rng.random() < 0.5:
             p = self.pick(phases)
-            return Question("time_frame", "phase", t, events=(p.start,) + ((p.end,) if p.end else ()))
+            return Question("time_frame", "phase", self._frame_upto(t), events=(p.start,) + ((p.end,) if p.end else ()))
         if not self.desc.events:
             return None
-        i = self.rng.randrange(len(self.desc.events))
+        i = int(self.rng.random() * len(self.desc.events))
         name = self.desc.events[i].name
         occurrence = sum(e.name == name for e in self.desc.events[:i])
         return Question("time_frame", "event_time", t, events=(name,), occurrence=occurrence)
@@ -135,13 +147,14 @@ class _Sampler:
         in_view = self.desc.visible_names(s, cam)
         if len(in_view) < 2:
             return None
-        groups = [g for g in sorted(self.groups) if sum(m in in_view for m in self.groups[g]) >= 2]
+        groups = [g for g in self.group_stems if sum(m in in_view for m in self.groups[g]) >= 2]
         if groups and self.rng.random() < 0.4:
             stem = self.pick(groups)
             anchors = [n for n in in_view if n not in self.groups[stem]]
             if anchors:
                 return Question("relation", "nearest", s, cam, (self.pick(anchors),) + self.groups[stem])
-        a, b = self.rng.sample(in_view, 2)
+        i, j = int(self.rng.random() * len(in_view)), int(self.rng.random() * (len(in_view) - 1))
+        a, b = in_view[i], in_view[j + (j >= i)]  # two distinct objects
         kind = "left_right" if self.rng.random() < 0.7 else "above_below"
         return Question("relation", kind, s, cam, (a, b))
 
@@ -165,7 +178,7 @@ def phrase(desc: EpisodeDescription, profile: TaskProfile, q: Question, t: int, 
         fields["obj"] = words(q.objects[0])
     elif q.kind == "event_time":
         fields["clause"] = profile.event_question(q.events[0]) + _occurrence_words(desc, q)
-    elif q.kind == "phase":
+    elif q.kind in ("phase", "phase_length"):
         fields["clause"] = next(p.words for p in profile.phases if p.start == q.events[0])
     elif q.kind == "nearest":
         fields["a"], fields["one"] = words(q.objects[0]), profile.category_words(profile.category(q.objects[1]))[:-1]
@@ -189,15 +202,16 @@ def synthesize(desc: EpisodeDescription, profile: TaskProfile, num_questions: in
     the verdict to the judge.
     """
     sampler = _Sampler(desc, profile, rng)
+    draws = [sampler.draw[f] for f in FAMILIES]  # a family drawn uniformly
     seen: set[tuple[int, Question]] = set()
     pairs: list[Pair] = []
     for _ in range(num_questions * DRAWS_PER_QUESTION):
         if len(pairs) == num_questions:
             break
-        t = rng.randrange(desc.num_frames)
+        t = int(rng.random() * desc.num_frames)
         q = None
         for _ in range(AIM_TRIES if rng.random() < AIM else 1):
-            q = sampler.draw[FAMILIES[rng.randrange(len(FAMILIES))]](t) or q
+            q = draws[int(rng.random() * len(draws))](t) or q
             if q is not None and (t, q) not in seen and _worth_asking(desc, profile, q, t):
                 break
         if q is None or (t, q) in seen:

@@ -121,6 +121,7 @@ PROFILES: dict[str, TaskProfile] = {
                      "the instruction) and presses the button again to turn it off. The burner does not "
                      "show how long it has been on, so the robot must remember when it turned it on."),
         events={"stove_on": "the stove turn on", "stove_off": "the stove turn off"},
+        counted={"times had the robot pressed the button": ("stove_on", "stove_off")},
         phases=(Phase("stove_on", "stove_off", "was the stove on"),),
     ),
     "CollabStore-v0": TaskProfile(
