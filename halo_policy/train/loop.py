@@ -213,7 +213,8 @@ def train(spec: TrainSpec) -> dict:
         model.answer_ids.copy_(torch.tensor(vocab.ids))
     steps_per_epoch = max(1, math.ceil(len(train_eps) / (cfg.batch_size * world)))
     total_steps = steps_per_epoch * cfg.epochs
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # fused: one kernel over all parameters; on one CPU thread the per-tensor loop took ~13% of a step
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: _lr_factor(s, cfg.warmup_epochs * steps_per_epoch, total_steps))
     state = {"epoch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "train_seconds": 0.0,
