@@ -212,8 +212,15 @@ def aggregate(records: list[dict], task: str, policy: str, condition: str = "cle
         vals = [r[key] for r in rs if r.get(key) is not None]
         return float(np.mean(vals)) if vals else None
 
+    # decision accuracy pooled over the seeds' decided episodes: where success sits at the floor because
+    # manipulation fails, this is what still shows the memory
+    decided = [r for r in rs if r.get("decision_accuracy") is not None and r.get("decisions")]
+    n_decided = sum(r["decisions"] for r in decided)
+    accuracy = (sum(r["decision_accuracy"] * r["decisions"] for r in decided) / n_decided if n_decided
+                else mean_of("decision_accuracy"))
     return {"success": float(np.mean(rates)), "std": float(np.std(rates)), "seeds": len(rs),
-            "ci95": list(wilson_interval(succ, n)), "memory_failure_rate": mean_of("memory_failure_rate"),
+            "ci95": list(wilson_interval(succ, n)), "decision_accuracy": accuracy, "decisions": n_decided,
+            "memory_failure_rate": mean_of("memory_failure_rate"),
             "manipulation_failure_rate": mean_of("manipulation_failure_rate")}
 
 
@@ -230,14 +237,14 @@ def _table(results: dict, policies: list[str], condition: str) -> list[str]:
 
     tasks = results["tasks"]
     head = ["method", *(f"{t.removesuffix('-v0')} ({get_spec(t).memory_type})" for t in tasks), "average",
-            "memory fail", "manip. fail"]
+            "decision acc.", "memory fail", "manip. fail"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in policies:
         aggs = [aggregate(results["records"], t, p, condition) for t in tasks]
         ok = [a for a in aggs if a is not None]
         avg = lambda key: (f"{np.mean([a[key] for a in ok if a[key] is not None]):.2f}"  # noqa: E731
                            if ok and any(a[key] is not None for a in ok) else "n/a")
-        lines.append("| " + " | ".join([p, *(_cell_text(a) for a in aggs), avg("success"),
+        lines.append("| " + " | ".join([p, *(_cell_text(a) for a in aggs), avg("success"), avg("decision_accuracy"),
                                         avg("memory_failure_rate"), avg("manipulation_failure_rate")]) + " |")
     return lines
 
@@ -251,7 +258,8 @@ def format_tables(results: dict) -> str:
     out = [f"# halo bench, preset {results['preset']}", "",
            f"{results['episodes']} demonstrations per task, {results['eval_episodes']} evaluation episodes per cell, "
            f"seeds {seeds}, {results['train_minutes'] or 'the preset'} training minutes per cell; cells: {cell}. "
-           "Failure columns: shares of all episodes (docs/failures.md), averaged over tasks.", ""]
+           "Decision accuracy: the share of decided episodes whose memory decision was right, pooled over seeds; "
+           "it and the failure columns (shares of all episodes, docs/failures.md) are averaged over tasks.", ""]
     conditions = results.get("conditions", ["clean"])
     for condition in conditions:
         tag = f" ({condition})" if len(conditions) > 1 else ""

@@ -155,7 +155,7 @@ def _evaluated(cell: Cell, summary: dict, condition: str, stress: str, say) -> d
         "task": cell.task, "policy": cell.policy, "seed": cell.seed, "condition": condition,
         "success_rate": evaluation["success_rate"], "ci95": evaluation["ci95"],
         "successes": evaluation["successes"], "episodes": evaluation["num_episodes"],
-        "decision_accuracy": evaluation["decision_accuracy"],
+        "decision_accuracy": evaluation["decision_accuracy"], "decisions": evaluation["decisions"],
         "memory_failure_rate": evaluation.get("memory_failure_rate"),
         "manipulation_failure_rate": evaluation.get("manipulation_failure_rate"),
         "mean_latency_ms": evaluation["mean_latency_ms"],
