@@ -46,7 +46,8 @@ from halo_policy.vqa.tasks import TaskProfile, event_words, profile_for, split_i
 
 VERDICTS = ("correct", "wrong", "hallucinated", "na")
 VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "hallucinated", "na": "N/A"}
-KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting", "box": "location", "boxes": "location",
+KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting",
+               "box": "location", "boxes": "location",
                "events_so_far": "events", "event_time": "time_frame", "phase": "time_frame",
                "left_right": "relation", "above_below": "relation", "nearest": "relation"}
 IOU = 0.5
@@ -571,7 +572,6 @@ class Auditor:
         lo, hi = nums[0], (nums[1] if len(nums) > 1 else nums[0])
         ok = any(abs(lo - v[0]) <= FRAME_SLACK and abs(hi - v[1]) <= FRAME_SLACK for v in truth)
         return kind, truth_text, ok, "within a frame at each end" if ok else "other frames"
-
 
     def _phase_span(self, phase, t: int) -> list[int] | None:
         """[first, last] frame of `phase` up to frame t; None before it began (or if it lasted no frame)."""

@@ -112,8 +112,7 @@ class _Sampler:
         if kind == "event_count":
             return Question("counting", kind, s, events=self.pick(self.counted))
         if kind == "phase_length":
-            p = self.pick(self.phases)
-            return Question("counting", kind, s, events=(p.start,) + ((p.end,) if p.end else ()))
+            return Question("counting", kind, s, events=self.pick(self.phases).events)
         return Question("counting", kind, s, self._camera(), self.groups[self.pick(self.group_stems)])
 
     def _location(self, t: int) -> Question | None:
@@ -131,10 +130,9 @@ class _Sampler:
         return Question("events", "events_so_far", self._frame_upto(t)) if self.desc.events else None
 
     def _time_frame(self, t: int) -> Question | None:
-        phases = self.phases
-        if phases and self.rng.random() < 0.5:
-            p = self.pick(phases)
-            return Question("time_frame", "phase", self._frame_upto(t), events=(p.start,) + ((p.end,) if p.end else ()))
+        if self.phases and self.rng.random() < 0.5:
+            events = self.pick(self.phases).events  # before the frame: the draws keep their order
+            return Question("time_frame", "phase", self._frame_upto(t), events=events)
         if not self.desc.events:
             return None
         i = int(self.rng.random() * len(self.desc.events))

@@ -23,6 +23,11 @@ class Phase:
     end: str | None
     words: str  # fits "During which frames {words}?", e.g. "was the stove on"
 
+    @property
+    def events(self) -> tuple[str, ...]:
+        """(start,) or (start, end): the events a phase question names."""
+        return (self.start,) + ((self.end,) if self.end else ())
+
 
 @dataclass(frozen=True)
 class TaskProfile:
