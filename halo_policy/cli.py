@@ -153,7 +153,7 @@ def _cmd_eval(args) -> None:
     result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
                       video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
                       progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
-                      stress=args.stress)
+                      stress=args.stress, replan=args.replan)
     print(format_eval(result))
     _write_json(args.out, result)
     print(f"written to {args.out}")
@@ -443,6 +443,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the last epoch's weights (default) or the best validation l1's")
     ev.add_argument("--ensemble", type=float, default=None, metavar="DECAY",
                     help="blend the overlapping action chunks, weight exp(-DECAY * age in queries)")
+    ev.add_argument("--replan", type=int, default=None, metavar="STEPS",
+                    help="query the policy every STEPS control steps, a divisor of the memory stride "
+                         "(default: the stride, 8); the memory still takes an entry every stride. "
+                         "For policies trained on every-step frames (halo collect --frame-every 1)")
     ev.add_argument("--stress", default="", metavar="NAME=VALUE,...",
                     help="drift stressors: action_noise, push_prob, push_speed, obs_noise, lighting "
                          "(docs/conditions.md), e.g. action_noise=0.1,push_prob=0.01")

@@ -188,8 +188,9 @@ def test_queries_every_stride_and_actions_since():
     calls = []
     original = policy.predict_action_chunk
 
-    def counting(obs):
-        chunk = original(obs)
+    def counting(obs, offset=0):
+        assert offset == 0
+        chunk = original(obs, offset=offset)
         since = obs[K.ACTIONS_SINCE]
         calls.append((None if since is None else since[0].clone().numpy(), chunk[0].clone().numpy()))
         return chunk
@@ -215,6 +216,44 @@ def test_queries_every_stride_and_actions_since():
         if q:
             np.testing.assert_array_equal(since, actions[(q - 1) * STRIDE:q * STRIDE])
     assert res["frames"]["agentview"].shape == (res["queries"], 64, 64, 3)
+
+
+def test_replanning_queries_between_strides():
+    """replan=2: a query every 2 steps, offsets 0, 2, 4, 6 within each stride; only the stride
+    queries receive the stride's executed actions, and 2 actions of each chunk are executed."""
+    policy = _tiny_policy(16, 4)
+    calls = []
+    original = policy.predict_action_chunk
+
+    def recording(obs, offset=0):
+        chunk = original(obs, offset=offset)
+        since = obs[K.ACTIONS_SINCE]
+        calls.append((offset, None if since is None else since[0].clone().numpy(), chunk[0].clone().numpy()))
+        return chunk
+
+    policy.predict_action_chunk = recording
+    spec = EvalSpec(run_dir="-", task=TASK, preset="quick", image_size=64, backbone="stand-in",
+                    backbone_weights=None, max_steps=MAX_STEPS, replan=2)
+    agent = ClosedLoopAgent(policy, StandInBackbone(16), replan=spec.replan)
+    env = make_eval_env(spec, agent.replan)
+    try:
+        assert env.render_every == 2
+        res = run_episode(agent, env, seed=1_000_123, keep_actions=True)
+    finally:
+        env.close()
+    steps, actions = res["steps"], res["actions"]
+    assert len(calls) == res["queries"] == math.ceil(steps / 2)
+    for q, (offset, since, chunk) in enumerate(calls):
+        assert offset == (2 * q) % STRIDE
+        n = min(2, steps - 2 * q)
+        np.testing.assert_array_equal(actions[2 * q:2 * q + n], np.clip(chunk[:n], -1, 1))
+        if offset or q == 0:
+            assert since is None
+        else:
+            np.testing.assert_array_equal(since, actions[2 * q - STRIDE:2 * q])
+    for bad in (0, 3, 16):
+        with pytest.raises(ValueError, match="replan must divide the memory stride 8"):
+            ClosedLoopAgent(policy, StandInBackbone(16), replan=bad)
 
 
 def test_chunk_ensembling_blends_the_overlapping_predictions():
@@ -251,6 +290,8 @@ def test_stand_in_evaluate_deterministic_with_video(stand_in_run, tmp_path):
     path = videos / "seed_5000.mp4"
     assert a["episodes"][0]["video"] == str(path) and path.stat().st_size > 0
     assert torch.get_num_threads() == threads  # the in-process run's 1 thread is undone afterwards
+    c = evaluate(stand_in_run, episodes=1, seed=5_000, progress=False, max_steps=MAX_STEPS, replan=4)
+    assert c["replan"] == 4 and a["replan"] == STRIDE and c["episodes"][0]["queries"] == 5
 
 
 def test_training_seeds_refused(stand_in_run):

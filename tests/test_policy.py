@@ -75,6 +75,39 @@ def test_streaming_equals_parallel(attention, options):
     assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * policy.config.entries_per_stride
 
 
+@pytest.mark.parametrize("attention", ["topk", "full", "lstm", "merged"])
+def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(attention):
+    """A query `offset` steps after a stride query (closed-loop replanning) sees the memory that
+    stride query left, like a training query at step 8s + offset; the stride queries that follow
+    are unchanged."""
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(attention=attention)).eval()
+    policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
+    batch = random_episode_batch()
+    offset = 3
+    between = random_episode_batch(seed=1)  # other observations, at steps 8s + 3
+    shifted = {**batch, K.QUERY_FEATURES: between[K.FEATURES], K.QUERY_PROPRIO: between[K.PROPRIO],
+               K.QUERY_STEPS: batch[K.QUERY_STEPS] + offset}
+    with torch.no_grad():
+        at_strides, in_between = parallel_readouts(policy, batch), parallel_readouts(policy, shifted)
+    b = 0
+    policy.reset()
+    with pytest.raises(ValueError, match="stride query first"):
+        policy.predict_action_chunk({K.FEATURES: batch[K.FEATURES][:1, 0], K.PROPRIO: batch[K.PROPRIO][:1, 0],
+                                     K.TEXT: batch[K.TEXT][:1], K.TEXT_MASK: batch[K.TEXT_MASK][:1]}, offset=offset)
+    for s in range(batch[K.PROPRIO].shape[1]):
+        text = {K.TEXT: batch[K.TEXT][b:b + 1], K.TEXT_MASK: batch[K.TEXT_MASK][b:b + 1]}
+        obs = {K.FEATURES: batch[K.FEATURES][b:b + 1, s], K.PROPRIO: batch[K.PROPRIO][b:b + 1, s],
+               K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][b:b + 1, s - 1] if s else None} | text
+        torch.testing.assert_close(policy.predict_action_chunk(obs)[0], at_strides[b, s], atol=2e-5, rtol=1e-4)
+        mid = {K.FEATURES: between[K.FEATURES][b:b + 1, s], K.PROPRIO: between[K.PROPRIO][b:b + 1, s]} | text
+        torch.testing.assert_close(policy.predict_action_chunk(mid, offset=offset)[0], in_between[b, s],
+                                   atol=2e-5, rtol=1e-4)
+    assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * policy.config.entries_per_stride
+    with pytest.raises(ValueError, match="offset must be in"):
+        policy.predict_action_chunk(mid, offset=STRIDE)
+
+
 def test_switched_off_inputs_have_no_effect():
     torch.manual_seed(0)
     policy = HaloPolicy(tiny_config(use_velocity=False, use_time=False)).eval()

@@ -3,7 +3,9 @@
 The policy is queried at the memory stride (``policy.config.stride``): the env renders every
 ``stride`` steps, both cameras are encoded by the run's frozen backbone, one
 ``predict_action_chunk`` returns a chunk, and its first ``stride`` actions are executed (receding
-horizon); those executed actions are passed as ``ACTIONS_SINCE`` at the next query.
+horizon); those executed actions are passed as ``ACTIONS_SINCE`` at the next query. With
+``replan`` below the stride, the policy is also queried in between (rendering every ``replan``
+steps) and executes ``replan`` actions a query; only the stride's queries write the memory.
 
 Episode ``i`` uses seed ``seed + i`` (default ``seed = 1_000_000``); seeds inside the run's
 ``config["data"]["train_seeds"]`` are refused. Each episode is deterministic given its seed:
@@ -49,6 +51,7 @@ class EvalSpec:
     weights: str = "last"  # the run's last weights, or "best" (best validation l1)
     ensemble: float | None = None  # chunk ensembling decay (ClosedLoopAgent); None executes the newest chunk
     stress: str = ""  # drift stressors, "name=value,..." (envs/stressors.py); "" for none
+    replan: int | None = None  # control steps between queries (ClosedLoopAgent); None: the memory stride
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -59,13 +62,14 @@ def load_backbone(name: str, weights: str | None):
     return build_backbone(name, weights)
 
 
-def make_eval_env(spec: EvalSpec, stride: int):
+def make_eval_env(spec: EvalSpec, every: int):
+    """The task's env for `spec`, rendering every `every` steps (the agent's query interval)."""
     from halo_policy.envs.registry import make_env
 
     from halo_policy.envs.stressors import StressedEnv, Stressors
 
     overrides = {} if spec.max_steps is None else {"max_steps": spec.max_steps}
-    env = make_env(spec.task, spec.preset, image_size=spec.image_size, render_every=stride, **overrides)
+    env = make_env(spec.task, spec.preset, image_size=spec.image_size, render_every=every, **overrides)
     stressors = Stressors.parse(spec.stress)
     return StressedEnv(env, stressors) if stressors.active else env
 
@@ -103,9 +107,15 @@ class ClosedLoopAgent:
 
     `ensemble`: temporal ensembling of the overlapping chunks (ACT's, at the query stride): the
     actions for the next stride are a weighted mean of what every earlier chunk still covering them
-    predicted, weight exp(-ensemble * age in queries); None executes the newest chunk alone."""
+    predicted, weight exp(-ensemble * age in queries); None executes the newest chunk alone.
 
-    def __init__(self, policy, backbone, ensemble: float | None = None):
+    `replan`: control steps between queries, a divisor of the memory stride (default: the stride).
+    Below the stride, the queries between two memory entries replan on the memory as it stands
+    (`HaloPolicy.predict_action_chunk`'s offset): closed-loop corrections more often, for the cost of
+    more renders and queries. Policies trained on every-step frames (`halo collect --frame-every 1`)
+    have seen such queries; others see them only at the stride."""
+
+    def __init__(self, policy, backbone, ensemble: float | None = None, replan: int | None = None):
         if ensemble is not None and ensemble < 0:
             raise ValueError(f"ensemble decay must be >= 0, got {ensemble}")
         self.policy = policy
@@ -114,6 +124,10 @@ class ClosedLoopAgent:
         self._chunks: list[tuple[int, np.ndarray]] = []  # (age in queries, chunk) still covering steps
         c = policy.config
         self.stride = c.stride
+        self.replan = c.stride if replan is None else int(replan)
+        if not 1 <= self.replan <= c.stride or c.stride % self.replan:
+            divisors = [d for d in range(1, c.stride + 1) if c.stride % d == 0]
+            raise ValueError(f"replan must divide the memory stride {c.stride}: one of {divisors}, got {replan}")
         if c.horizon < c.stride:
             raise ValueError(f"policy horizon ({c.horizon}) is shorter than its stride ({c.stride})")
         if c.num_cameras != len(CAMERAS):
@@ -162,8 +176,10 @@ class ClosedLoopAgent:
     def uses_keyframes(self) -> bool:
         return self.policy.config.keyframes_only
 
-    def query(self, obs: dict, instruction: str, actions_since: np.ndarray | None) -> tuple[np.ndarray, float, float]:
-        """(the next `stride` actions clipped to [-1, 1], encode ms, infer ms)."""
+    def query(self, obs: dict, instruction: str, actions_since: np.ndarray | None, offset: int = 0
+              ) -> tuple[np.ndarray, float, float]:
+        """(the next `replan` actions clipped to [-1, 1], encode ms, infer ms). `offset`: steps since
+        the last stride query (0 at a stride query, which writes the memory)."""
         t0 = time.perf_counter()
         images = np.stack([obs[cam] for cam in CAMERAS])
         feats = self.backbone.encode(images).to(self.device, torch.float32)[None]  # (1, C, n, f)
@@ -183,14 +199,15 @@ class ClosedLoopAgent:
             batch[K.KEYFRAME] = torch.tensor([bool(obs["keyframe"])], device=self.device)
         if "memory_input" in obs:
             batch[K.MEMORY_INPUT_NOW] = torch.as_tensor(obs["memory_input"], dtype=torch.float32, device=self.device)[None]
-        chunk = self.policy.predict_action_chunk(batch)[0].detach().cpu().numpy().astype(np.float64)
-        actions = np.clip(self._blend(chunk, first=actions_since is None), -1.0, 1.0).astype(np.float32)
+        chunk = self.policy.predict_action_chunk(batch, offset=offset)[0].detach().cpu().numpy().astype(np.float64)
+        first = actions_since is None and offset == 0
+        actions = np.clip(self._blend(chunk, first=first), -1.0, 1.0).astype(np.float32)
         t2 = time.perf_counter()
         return actions, 1e3 * (t1 - t0), 1e3 * (t2 - t1)
 
 
     def _blend(self, chunk: np.ndarray, first: bool) -> np.ndarray:
-        s = self.stride
+        s = self.replan
         if self.ensemble is None:
             return chunk[:s]
         if first:
@@ -210,7 +227,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     queries, wall_s, latencies_ms (encode + infer per query), encode_ms, infer_ms, action_digest
     (sha256 of the executed actions); plus `actions` (T, A) with keep_actions and `frames`
     {camera: (F, H, W, 3)} at the queries with record_frames."""
-    stride = agent.stride
+    stride, replan = agent.stride, agent.replan
     t_start = time.perf_counter()
     agent.policy.reset()
     obs, info = env.reset(seed=int(seed))
@@ -218,7 +235,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     executed: list[np.ndarray] = []
     frames: dict[str, list[np.ndarray]] = {cam: [] for cam in CAMERAS}
     encode_ms, infer_ms = [], []
-    since, step, done = None, 0, False
+    step, done = 0, False
     keyframe = None
     if agent.uses_memory_input:
         from halo_policy.models.memory_inputs import memory_vectors
@@ -230,9 +247,10 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         if record_frames:
             for cam in CAMERAS:
                 frames[cam].append(obs[cam])
+        offset = step % stride  # 0: a memory stride, whose query writes the memory
         if agent.uses_oracle:  # the privileged hidden variable, as the stored episodes give it in training
             obs = obs | {"oracle": env.task.oracle_features(step)}
-        if keyframe is not None or agent.uses_memory_input:  # annotation-based inputs, as on the stored episodes
+        if offset == 0 and (keyframe is not None or agent.uses_memory_input):  # annotation inputs, as stored
             boxes, pixels, _ = env.frame_annotations()
             if keyframe is not None:
                 obs = obs | {"keyframe": keyframe(pixels, step, [e.step for e in env.task.events])}
@@ -240,7 +258,8 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
                 obs = obs | {"memory_input": memory_vectors(agent.policy.config.memory_input, env.task.name,
                                                             env.object_names, boxes[None], pixels[None],
                                                             env.image_size)[0]}
-        chunk, enc, inf = agent.query(obs, instruction, since)
+        since = np.stack(executed[-stride:]) if step and offset == 0 else None  # the stride's actions
+        chunk, enc, inf = agent.query(obs, instruction, since, offset)
         encode_ms.append(enc)
         infer_ms.append(inf)
         for action in chunk:
@@ -250,7 +269,6 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
             if terminated or truncated:
                 done = True
                 break
-        since = chunk  # a full stride was executed whenever there is a next query
     actions = np.stack(executed).astype(np.float32)
     result = {
         "seed": int(seed),
@@ -266,7 +284,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         "infer_ms": float(np.mean(infer_ms)),
         "action_digest": hashlib.sha256(actions.tobytes()).hexdigest()[:16],
     }
-    assert result["queries"] == math.ceil(step / stride)
+    assert result["queries"] == math.ceil(step / replan)
     if keep_actions:
         result["actions"] = actions
     if record_frames:
@@ -274,12 +292,13 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     return result
 
 
-def write_video(frames: dict[str, np.ndarray], path: Path, stride: int) -> Path:
-    """MP4 of the frames seen at the queries (cameras side by side), played in real time."""
+def write_video(frames: dict[str, np.ndarray], path: Path, every: int) -> Path:
+    """MP4 of the frames seen at the queries, `every` steps apart (cameras side by side), played in
+    real time."""
     from halo_policy.data.video import write_episode_video
 
     source = SimpleNamespace(num_frames=len(frames[CAMERAS[0]]), cameras=list(CAMERAS), frames=frames)
-    return write_episode_video(source, path, fps=10 / stride)
+    return write_episode_video(source, path, fps=10 / every)
 
 
 # --- one evaluation context per process ----------------------------------------------------------
@@ -292,9 +311,9 @@ class _Context:
         if backbone is None:
             backbone = load_backbone(spec.backbone, spec.backbone_weights)
         self.spec = spec
-        self.agent = ClosedLoopAgent(policy, backbone, spec.ensemble)
+        self.agent = ClosedLoopAgent(policy, backbone, spec.ensemble, spec.replan)
         self.agent.check(spec.image_size)
-        self.env = make_eval_env(spec, self.agent.stride)
+        self.env = make_eval_env(spec, self.agent.replan)
         self.env.reset(seed=0)  # creates the rendering context now, not inside the first episode's wall time
 
     def episode(self, seed: int) -> dict[str, Any]:
@@ -303,7 +322,7 @@ class _Context:
         if video:
             frames = result.pop("frames")
             result["video"] = str(write_video(frames, Path(self.spec.video_dir) / f"seed_{seed}.mp4",
-                                              self.agent.stride))
+                                              self.agent.replan))
         return result
 
     def close(self) -> None:
@@ -376,10 +395,11 @@ def weights_file(which: str) -> str:
 
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
              video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last",
-             ensemble: float | None = None, stress: str = "") -> dict[str, Any]:
+             ensemble: float | None = None, stress: str = "", replan: int | None = None) -> dict[str, Any]:
     """Evaluate the run's weights (`weights`: "last", the default, or "best" validation l1; in our
     runs the validation l1 stopped improving long before the closed loop did) in closed loop on
-    `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks (`ClosedLoopAgent`); `stress`
+    `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks and `replan` queries between
+    memory strides (`ClosedLoopAgent`); `stress`
     applies drift stressors ("action_noise=0.1,push_prob=0.01", `halo_policy.envs.stressors`).
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
@@ -418,7 +438,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
                     backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
                     video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble,
-                    stress=stress)
+                    stress=stress, replan=replan)
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
 
@@ -426,7 +446,8 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     # loaded here for both paths: a backbone that is missing or does not fit the policy fails
     # with its own message rather than as a broken worker pool
     backbone = load_backbone(name, backbone_weights)
-    ClosedLoopAgent(policy, backbone, ensemble).check(spec.image_size)
+    agent = ClosedLoopAgent(policy, backbone, ensemble, replan)
+    agent.check(spec.image_size)
     backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
     workers = min(workers, episodes)
     bar = tqdm(total=episodes, desc=f"eval {run_task}", unit="ep", disable=not progress, leave=False)
@@ -444,6 +465,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         "attention": policy_cfg.get("attention"),
         "weights": weights,
         "ensemble": ensemble,
+        "replan": agent.replan,
         "stress": stressors.to_dict() if stressors.active else None,
         "backbone": backbone_id,
         "image_size": spec.image_size,

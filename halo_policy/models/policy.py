@@ -331,11 +331,22 @@ class HaloPolicy(nn.Module):
         self._step = 0
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict) -> torch.Tensor:
+    def predict_action_chunk(self, obs: dict, offset: int = 0) -> torch.Tensor:
         """One query. obs: features (B, C, n, f), proprio (B, P), text/text_mask (B, L), and
         actions_since (B, stride, A), the actions executed since the previous query (ignored at the
-        first). Returns (B, horizon, A) actions in the env's units."""
+        first). Returns (B, horizon, A) actions in the env's units.
+
+        `offset` in 1..stride-1 replans between memory strides: a query `offset` steps after the
+        last stride query that reads the memory as that query left it and writes nothing (training
+        on every-step frames, `halo collect --frame-every 1`, asks exactly such queries)."""
         c = self.config
+        if offset:
+            if not 0 < offset < c.stride:
+                raise ValueError(f"offset must be in 0..{c.stride - 1} (steps since the last stride query), got {offset}")
+            if self.state is None:
+                raise ValueError("an offset query needs a stride query first (offset 0 at the episode start)")
+            steps = torch.full((obs[K.PROPRIO].shape[0],), self._step - c.stride + offset, device=obs[K.PROPRIO].device)
+            return self._query_chunk(obs, steps)[0]
         if self.state is None:
             self.state = self.backbone.new_state()
         B = obs[K.PROPRIO].shape[0]
@@ -357,9 +368,7 @@ class HaloPolicy(nn.Module):
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
             self.state = self.backbone.append_entries(self.state, entries, keep)
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
-        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
-        text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
-        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
+        pred, obs_emb = self._query_chunk(obs, steps)
         if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
             if K.MEMORY_INPUT_NOW not in obs:
                 raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
@@ -368,8 +377,17 @@ class HaloPolicy(nn.Module):
             self._pending_obs = obs_emb
         self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None
         self._step += c.stride
+        return pred
+
+    def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the action chunk (B, horizon, A) in env units, the observation embeddings (B, C, d)) of
+        a query at `steps` on the memory as it stands."""
+        c = self.config
+        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
+        text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
+        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean
         if c.binary_actions:
             dims = list(c.binary_actions)
             pred[..., dims] = torch.where(pred[..., dims] >= 0, 1.0, -1.0)
-        return pred
+        return pred, obs_emb
