@@ -123,7 +123,8 @@ def _done(cell) -> bool:
 
 
 def estimate_minutes(spec: BenchSpec, todo: int) -> float:
-    """Minutes the cells still to run should take: training budget plus evaluation, `jobs` at a time."""
+    """Minutes the cells still to run should take: training budget plus evaluation, `jobs` at a time
+    (an upper bound where cells reach their epoch cap first)."""
     per_cell = (spec.train_minutes or 20.0) + spec.eval_episodes * EVAL_SECONDS_PER_EPISODE / 60
     return per_cell * -(-todo // spec.jobs)
 
@@ -168,19 +169,28 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
         if _done(c):
             records[c.run_dir] = _run_cell(c)  # reads the saved results back
             bar.update()
+    pool_started = time.perf_counter()
+
+    def finish(c, recs: list[dict], finished: int) -> None:
+        records[c.run_dir] = recs
+        bar.update()
+        outcome = ", ".join(f"{r['condition']} {r['success_rate']:.2f}" if "error" not in r else "error" for r in recs)
+        bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: {outcome}")
+        # a line per cell, for logs (where the bar is off); the time left from the measured pace,
+        # which beats the first estimate when cells stop early at their epoch cap
+        elapsed = (time.perf_counter() - pool_started) / 60
+        (bar.write if spec.progress else say)(
+            f"[{finished}/{len(todo)}] {c.task} {c.policy} seed {c.seed}: {outcome}; "
+            f"{elapsed:.0f} min so far, about {elapsed / finished * (len(todo) - finished):.0f} min left")
+
     if spec.jobs == 1:
-        for c in todo:
-            records[c.run_dir] = _run_cell(replace(c, progress=spec.progress))
-            bar.update()
+        for finished, c in enumerate(todo, 1):
+            finish(c, _run_cell(replace(c, progress=spec.progress)), finished)
     else:
         with cf.ProcessPoolExecutor(spec.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
             futures = {pool.submit(_run_cell, c): c for c in todo}
-            for fut in cf.as_completed(futures):
-                c = futures[fut]
-                records[c.run_dir] = recs = fut.result()
-                bar.update()
-                bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: " + ", ".join(
-                    f"{r['condition']} {r['success_rate']:.2f}" if "error" not in r else "error" for r in recs))
+            for finished, fut in enumerate(cf.as_completed(futures), 1):
+                finish(futures[fut], fut.result(), finished)
     bar.close()
     ordered = [r for c in cells for r in records[c.run_dir]]
     for r in ordered:

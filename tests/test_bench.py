@@ -39,6 +39,7 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
     assert md == format_tables(json.loads((tmp_path / "results.json").read_text()))
     assert (tmp_path / "results.png").stat().st_size > 1000
     assert any("to run, 2 at a time" in s for s in said)
+    assert sorted(s.split("]")[0] for s in said if "min left" in s) == [f"[{i}/5" for i in range(1, 6)]  # a line a cell
 
     said.clear()
     again = run_bench(spec, say=said.append)  # four cells are done: only the failing one is tried again
