@@ -3,6 +3,8 @@ determinism, bad input, and the openai backend against a real LLM server (llama.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import dataclasses
 import json
 import re
@@ -279,3 +281,22 @@ def test_questions_answerable_from_the_question_alone_are_dropped():
     assert judge_question_priors(records) == 6
     assert not any(r.kept for r in same) and all(r.score == 2 for r in same)
     assert all(r.kept for r in varied + few)
+
+
+def test_question_priors_use_the_evaluation_matcher():
+    """No exact answer dominates, but one guess is right for most pairs under `halo eval-vqa`'s rule
+    (overlap for frames, IoU >= 0.5 for boxes): the question gives its answer away all the same."""
+    from halo_policy.vqa.judge import best_guess_hits, judge_question_priors
+
+    def rec(ep, q, a, kind):
+        return VQARecord(episode=ep, query_frame=9, query_step=72, camera=None, family="time_frame", question=q,
+                         answer=a, answer_type=kind, value=None, score=5, kept=True)
+
+    near = [rec(e, "when was the block covered?", f"frames {3 + e % 3}-{4 + e % 3}", "frames") for e in range(6)]
+    spread = [rec(e, "when was cover 1 lifted?", f"frames {4 * e}-{4 * e + 1}", "frames") for e in range(6)]
+    boxes = [rec(e, "where was cover 0 in frame 1?", f"[{10 + e % 2}, 10, 30, 30]", "box") for e in range(6)]
+    assert best_guess_hits("frames", Counter(r.answer for r in near)) == 6  # "frames 4-5" overlaps all three
+    assert best_guess_hits("frames", Counter(r.answer for r in spread)) == 1
+    assert best_guess_hits("box", Counter(["[0, 0, 10, 10]", "not a box", "not a box"])) == 2  # unparsable: itself
+    assert judge_question_priors(near + spread + boxes) == 12
+    assert all(r.kept for r in spread) and not any(r.kept for r in near + boxes)

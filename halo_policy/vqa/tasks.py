@@ -88,6 +88,7 @@ GENERIC = TaskProfile(description="A robot manipulates objects on a table in fro
 
 PROFILES: dict[str, TaskProfile] = {
     "RetrieveObject-v0": TaskProfile(
+        offline_draws=3000,  # its time frames and most cover boxes are the same in every episode
         description=("A red block is shown on the table while covers hover above the possible places; the "
                      "covers then come down and hide it. After a delay the robot must lift the cover that "
                      "hides the red block and carry the block to the green mat. Lifting the wrong cover "
