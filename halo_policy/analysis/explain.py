@@ -117,10 +117,10 @@ class _Capture:
         self.policy, self.recorder, self.inputs, self.chunks = policy, recorder, [], []
         self._original = policy.predict_action_chunk
 
-    def __call__(self, obs):
+    def __call__(self, obs, offset: int = 0):
         self.recorder.start_query()
         self.inputs.append({k: (None if v is None else v.detach().clone()) for k, v in obs.items()})
-        chunk = self._original(obs)
+        chunk = self._original(obs, offset=offset)
         self.chunks.append(chunk.detach().clone())
         return chunk
 
