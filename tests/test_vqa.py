@@ -119,6 +119,10 @@ def check_pair(ep: dict, rec: VQARecord, min_pixels: int) -> None:
     elif kind == "phase_length":
         first, last = _expected_frames(ep, spec)
         assert int(answer) == last - first + 1
+    elif kind == "elapsed":
+        start = next(e["step"] for e in ep["events"] if e["name"] == spec["events"][0])
+        assert start <= ep["steps"][s]
+        assert int(answer) == s - min(i for i in range(len(ep["steps"])) if ep["steps"][i] >= start)
     elif kind in ("left_right", "above_below"):
         axis = 0 if kind == "left_right" else 1
         d = centre(s, idx[0])[axis] - centre(s, idx[1])[axis]

@@ -131,6 +131,18 @@ def test_event_count_corruption(data, offline):
     assert auditor.audit(_with(rec, answer="a purple drawer")).verdict == "hallucinated"
 
 
+def test_elapsed_time_corruption(data, offline):
+    task = "HeatStove-v0"
+    auditor = _auditor(data, task)
+    rec = _kept(data, offline, task, "elapsed")
+    assert "since the stove was turned on" in rec.question and auditor.audit(_with(rec)).verdict == "correct"
+    assert auditor.audit(_with(rec, answer=str(int(rec.answer) + 1))).verdict == "wrong"
+    on = dict(auditor.gt.events)["stove_on"]
+    early = next(f for f, s in enumerate(auditor.gt.steps) if s < on)  # before the stove was on: no answer
+    asked = _with(rec, question=re.sub(r"frame \d+", f"frame {early}", rec.question), answer="0")
+    assert auditor.audit(asked).verdict == "wrong" and auditor.audit(_with(asked, answer="N/A")).verdict == "na"
+
+
 def test_audit_cli_writes_json_and_png(data, offline, capsys):
     task = "HeatStove-v0"
     assert main(["vqa", "--data", str(data / task), "--audit-only", str(offline[task])]) == 0

@@ -47,6 +47,7 @@ from halo_policy.vqa.tasks import TaskProfile, event_words, profile_for, split_i
 VERDICTS = ("correct", "wrong", "hallucinated", "na")
 VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "hallucinated", "na": "N/A"}
 KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting",
+               "elapsed": "counting",
                "box": "location", "boxes": "location",
                "events_so_far": "events", "event_time": "time_frame", "phase": "time_frame",
                "left_right": "relation", "above_below": "relation", "nearest": "relation"}
@@ -211,7 +212,8 @@ class Vocabulary:
             body = r"[\s-]+".join(map(re.escape, w.split()))
             self.patterns.append((re.compile(rf"\b{body}(e?s)?\b(?:\s*(?:#|no\.)?\s*(\d+)\b)?"), words[w]))
         text = " ".join([p.description, self.instruction, *words, *p.stems, *p.counted,
-                         *(ph.words for ph in p.phases), *(event_words(e) for e, _ in gt.events)])
+                         *(ph.words for ph in p.phases), *p.elapsed.values(),
+                         *(event_words(e) for e, _ in gt.events)])
         self.allowed = {_singular(t) for t in _tokens(text)} | ALWAYS
         names = {e for e, _ in gt.events}
         for key in p.events:
@@ -222,6 +224,9 @@ class Vocabulary:
             sets.append(_keywords(clause))
             self.clauses[clause.lower()] = name
             self.events[name] = sets
+        for name, clause in p.elapsed.items():  # "the stove was turned on"
+            self.clauses[clause.lower()] = name
+            self.events.setdefault(name, []).append(_keywords(clause))
 
     def mentions(self, text: str) -> list[Mention]:
         """Objects named in ``text`` (normalised), left to right; longest names first."""
@@ -455,8 +460,13 @@ class Auditor:
         gt, p = self.gt, self.profile
         visual = re.search(r"visible|\bsee\b|\bseen\b|camera|in view", q)
         kind, truth = None, None
-        phase = self._phase(q)[0] if re.search(r"how many frames", q) else None
-        if phase is not None:
+        since = re.search(r"how many frames .*\bsince\b|how long (ago|since)", q)
+        phase = self._phase(q)[0] if re.search(r"how many frames", q) and not since else None
+        if since:
+            kind, truth = "elapsed", self._elapsed(q, s)
+            if truth is None:
+                return kind, "N/A", False, f"not yet by frame {s}"
+        elif phase is not None:
             span = self._phase_span(phase, s)
             kind, truth = "phase_length", 0 if span is None else span[1] - span[0] + 1
         elif not visual:
@@ -493,6 +503,19 @@ class Auditor:
         nums = _ints(a2) or [NUMBER_WORDS[w] for w in _tokens(a2) if w in NUMBER_WORDS]
         ok = bool(nums) and nums[0] == truth
         return kind, str(truth), ok, "exact count" if ok else ("not a count" if not nums else "another count")
+
+    def _elapsed(self, q, s: int) -> int | None:
+        """Frames from the first frame after the named event's first occurrence to frame s (None: not yet)."""
+        gt = self.gt
+        event, sure = self.vocab.match_event(q)
+        if event is None:
+            raise _Unanswerable("names no task event to count frames since", "elapsed")
+        steps = [st for e, st in gt.events if e == event]
+        if not steps:
+            raise _Hallucinated(f"asks about {event_words(event)!r}, which never happened", "elapsed")
+        if steps[0] > gt.steps[s]:
+            return None
+        return s - min(i for i, st in enumerate(gt.steps) if st >= steps[0])
 
     def _location(self, q, a, s, is_na):
         gt = self.gt

@@ -14,6 +14,7 @@ family         kind: what is asked                                             a
 counting       visible_count: objects of a kind seen by a camera in frame s    count
                event_count: how many times an event had happened by frame s    count
                phase_length: how many frames an interval had lasted by frame s count
+               elapsed: how many frames had passed since an event by frame s   count
 location       box: one object's box in frame s and camera c                   box
                boxes: the boxes of every object of a kind                      boxes
 events         events_so_far: the task events up to frame s                    events
@@ -35,11 +36,12 @@ from halo_policy.vqa.tasks import TaskProfile, event_words
 
 FAMILIES = ("counting", "location", "events", "time_frame", "relation")
 ANSWER_TYPES = {
-    "visible_count": "count", "event_count": "count", "phase_length": "count", "box": "box", "boxes": "boxes",
+    "visible_count": "count", "event_count": "count", "phase_length": "count", "elapsed": "count",
+    "box": "box", "boxes": "boxes",
     "events_so_far": "events", "event_time": "frames", "phase": "frames",
     "left_right": "relation", "above_below": "relation", "nearest": "object",
 }
-EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_time", "phase", "phase_length"})
+EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_time", "phase", "phase_length", "elapsed"})
 NA = "N/A"
 BOX_IOU = 0.5  # a predicted box matches when its IoU with the true one is at least this
 RELATION_MARGIN = 3  # pixels between box centres for left/right or above/below to be asked
@@ -102,6 +104,9 @@ def truth(desc: EpisodeDescription, q: Question, frame: int | None = None) -> An
         if step is None or step > desc.step(s):
             return None  # not happened yet when asked
         return [desc.last_frame_at(step), desc.first_frame_at(step)]
+    if k == "elapsed":  # frames from the first frame after the event's first occurrence to frame s
+        step = _occurrence_step(desc, q.events[0], 0)
+        return None if step is None or step > desc.step(s) else s - desc.first_frame_at(step)
     if k in ("phase", "phase_length"):
         start = _occurrence_step(desc, q.events[0], 0)
         if start is None or start > desc.step(s):

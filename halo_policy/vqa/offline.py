@@ -41,6 +41,8 @@ PHRASES: dict[str, tuple[str, ...]] = {
     "boxes": ("What were the locations of all the {cat} in frame {s} in the {cam} camera?",
               "Give the bounding boxes of all {cat} visible in the {cam} camera in frame {s}."),
     "phase_length": ("By frame {s}, for how many frames {clause}?", "Up to frame {s}, for how many frames {clause}?"),
+    "elapsed": ("By frame {s}, how many frames had passed since {clause}?",
+                "Up to frame {s}, how many frames had gone by since {clause}?"),
     "events_so_far": ("Which task events had happened up to frame {s}?",
                       "Describe the task events up until frame {s}.",
                       "What had happened in the task by frame {s}?"),
@@ -84,6 +86,7 @@ class _Sampler:
         present = {e.name for e in desc.events}
         self.phases = [p for p in profile.phases if p.start in present]
         self.counted = list(profile.counted.values())
+        self.elapsed = [e for e in profile.elapsed if e in present]
         # (camera, object) -> the frames it is visible in, ascending (location questions aim at those)
         self.seen = {(c, o): np.flatnonzero(desc.visible[:, ci, oi]).tolist()
                      for ci, c in enumerate(desc.cameras) for oi, o in enumerate(desc.object_names)}
@@ -105,7 +108,7 @@ class _Sampler:
 
     def _counting(self, t: int) -> Question | None:
         kinds = [k for k, ok in (("event_count", self.counted), ("phase_length", self.phases),
-                                 ("visible_count", self.groups)) if ok]
+                                 ("visible_count", self.groups), ("elapsed", self.elapsed)) if ok]
         if not kinds:
             return None
         kind, s = self.pick(kinds), self._frame_upto(t)
@@ -113,6 +116,8 @@ class _Sampler:
             return Question("counting", kind, s, events=self.pick(self.counted))
         if kind == "phase_length":
             return Question("counting", kind, s, events=self.pick(self.phases).events)
+        if kind == "elapsed":
+            return Question("counting", kind, s, events=(self.pick(self.elapsed),))
         return Question("counting", kind, s, self._camera(), self.groups[self.pick(self.group_stems)])
 
     def _location(self, t: int) -> Question | None:
@@ -176,6 +181,8 @@ def phrase(desc: EpisodeDescription, profile: TaskProfile, q: Question, t: int, 
         fields["obj"] = words(q.objects[0])
     elif q.kind == "event_time":
         fields["clause"] = profile.event_question(q.events[0]) + _occurrence_words(desc, q)
+    elif q.kind == "elapsed":
+        fields["clause"] = profile.elapsed[q.events[0]]
     elif q.kind in ("phase", "phase_length"):
         fields["clause"] = next(p.words for p in profile.phases if p.start == q.events[0])
     elif q.kind == "nearest":
@@ -207,12 +214,14 @@ def synthesize(desc: EpisodeDescription, profile: TaskProfile, num_questions: in
         if len(pairs) == num_questions:
             break
         t = int(rng.random() * desc.num_frames)
-        q = None
+        q, fresh = None, False  # the last question drawn, and whether it is new at this frame
         for _ in range(AIM_TRIES if rng.random() < AIM else 1):
-            q = draws[int(rng.random() * len(draws))](t) or q
-            if q is not None and (t, q) not in seen and _worth_asking(desc, profile, q, t):
-                break
-        if q is None or (t, q) in seen:
+            drawn = draws[int(rng.random() * len(draws))](t)
+            if drawn is not None:
+                q, fresh = drawn, (t, drawn) not in seen
+                if fresh and _worth_asking(desc, profile, q, t):
+                    break
+        if not fresh:
             continue
         seen.add((t, q))
         value = truth(desc, q)

@@ -27,7 +27,7 @@ For each QUERY-FRAME INDEX, in the order given:
 to that frame.
 2. Write ONE question the robot could answer at that frame only by remembering earlier observations \
 (up to and including the query frame, never later ones). Pick what the task needs most:
-   - counting: how many objects of a kind a camera saw in a frame, how many times an event had happened, or for how many frames a state (the stove on) had lasted
+   - counting: how many objects of a kind a camera saw in a frame, how many times an event had happened, for how many frames a state (the stove on) had lasted, or how many frames had passed since an event
    - location: the bounding box of an object in a given frame and camera
    - task events: which task events had happened up to a frame
    - time frame: between which frames an event happened

@@ -37,6 +37,8 @@ class TaskProfile:
     events: dict[str, str] = field(default_factory=dict)  # event name (digits as {i}) -> "When did {...}?"
     counted: dict[str, tuple[str, ...]] = field(default_factory=dict)  # "{...} by frame s" -> event names
     phases: tuple[Phase, ...] = ()
+    # events whose age matters: name -> clause for "how many frames had passed since {...}"
+    elapsed: dict[str, str] = field(default_factory=dict)
     # offline backend: query frames drawn per episode by default, so that 50 quick-preset
     # demonstrations give the paper's 20k-30k kept pairs (measured; docs/vqa.md)
     offline_draws: int = 2000
@@ -123,12 +125,14 @@ PROFILES: dict[str, TaskProfile] = {
         counted={"blocks had been put in the bin": ("stored_block",)},
     ),
     "HeatStove-v0": TaskProfile(
+        offline_draws=2400,  # short episodes: most draws repeat a question, more are needed for 20k
         description=("The robot presses the button to turn the stove on, lets it heat for T minutes (T is in "
                      "the instruction) and presses the button again to turn it off. The burner does not "
                      "show how long it has been on, so the robot must remember when it turned it on."),
         events={"stove_on": "the stove turn on", "stove_off": "the stove turn off"},
         counted={"times had the robot pressed the button": ("stove_on", "stove_off")},
         phases=(Phase("stove_on", "stove_off", "was the stove on"),),
+        elapsed={"stove_on": "the stove was turned on"},  # the timer the task is about
     ),
     "CollabStore-v0": TaskProfile(
         offline_draws=1100,
