@@ -218,6 +218,18 @@ def _cmd_drift(args) -> None:
     print(f"written to {out} and {png}")
 
 
+def _cmd_probe(args) -> None:
+    from halo_policy.analysis.probe import format_probe, plot_probe, probe
+
+    result = probe(args.data, backbone=args.backbone, weights=args.weights, bins=args.bins, folds=args.folds,
+                   progress=not args.no_progress)
+    out = Path(args.out) if args.out else Path(args.data) / "probe.json"
+    print(format_probe(result))
+    _write_json(out, result)
+    png = plot_probe(result, out.with_suffix(".png"))
+    print(f"written to {out} and {png}")
+
+
 def _cmd_toy(args) -> None:
     from halo_policy.analysis.toy import ToyConfig, format_toy, plot_toy, run_toy
 
@@ -503,6 +515,16 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--out", default=None, help="results JSON (default: RUN/drift.json; the plot beside it)")
     dr.add_argument("--no-progress", action="store_true")
     dr.set_defaults(fn=_cmd_drift)
+
+    pr = sub.add_parser("probe", help="how well one frame's frozen features tell the hidden state, over the episode")
+    pr.add_argument("--data", required=True)
+    pr.add_argument("--backbone", default="efficientnet_lite0")
+    pr.add_argument("--weights", default=None)
+    pr.add_argument("--bins", type=int, default=10, help="points of normalised episode time probed")
+    pr.add_argument("--folds", type=int, default=5, help="cross-validation folds over episodes")
+    pr.add_argument("--out", default=None, help="results JSON (default: DATA/probe.json; the plot beside it)")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.set_defaults(fn=_cmd_probe)
 
     ty = sub.add_parser("toy", help="the k-versus-N retrieval study on synthetic memories")
     ty.add_argument("--k", default="1,2,4,8,16")

@@ -184,3 +184,33 @@ def test_explain_refuses_a_policy_without_memory(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="no memory"):
         explain(run, seed=1)
 
+
+
+# --- the feature probe ---------------------------------------------------------------------------
+def test_probe_reads_separable_labels_and_not_random_ones():
+    from halo_policy.analysis.probe import cv_accuracy
+
+    rng = np.random.default_rng(0)
+    y = rng.integers(0, 3, 60)
+    x = rng.normal(size=(60, 200)) + np.eye(3)[y] @ rng.normal(size=(3, 200)) * 3
+    assert cv_accuracy(x, y) == 1.0
+    noise = rng.normal(size=(60, 200))
+    assert cv_accuracy(noise, y) < 0.6  # chance is about 1/3: nothing of a test fold's labels leaks in
+    with pytest.raises(ValueError, match="too few"):
+        cv_accuracy(x[:3], y[:3])
+
+
+def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
+    data = tmp_path / "data"
+    collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
+    out = tmp_path / "probe.json"
+    assert cli.main(["probe", "--data", str(data), "--folds", "3", "--bins", "2", "--out", str(out),
+                     "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert result["kind"] == "halo.probe" and result["episodes"] == 6 and result["task"] == TASK
+    assert set(result["variables"]) == {"target_slot", "events_so_far"}  # num_slots is the same everywhere
+    for v in result["variables"].values():
+        assert len(v["curve"]["t"]) == len(v["curve"]["accuracy"]) == 3
+        assert 0 <= v["decision"]["accuracy"] <= 1 and v["decision"]["chance"] >= 1 / 3
+    assert "target_slot" in printed and out.with_suffix(".png").stat().st_size > 0

@@ -77,7 +77,7 @@ def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
     the env: the same numbers, at every step of an expert episode."""
     from halo_policy.envs.rollout import run_expert
 
-    for task_id in ("StoreNObjects-v0", "HeatStove-v0", "RetrieveObject-v0"):
+    for task_id in ("StoreNObjects-v0", "HeatStove-v0", "RetrieveObject-v0", "ReturnToContainer-v0"):
         env = make_env(task_id, "quick", render_every=10**9)
         run_expert(env, seed=5)
         live = [env.task.oracle_features(s) for s in range(0, env.step_count, 8)]
@@ -87,7 +87,24 @@ def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
         env.close()
         np.testing.assert_array_equal(np.stack(live), np.stack(stored))
         assert np.stack(live).shape[1] == ORACLE_DIM
-        assert len({tuple(x) for x in live}) > 1 or task_id == "RetrieveObject-v0"  # counts and clocks move
+        # counts and clocks move; a place does not
+        assert len({tuple(x) for x in live}) > 1 or task_id in ("RetrieveObject-v0", "ReturnToContainer-v0")
+
+
+def test_return_oracle_names_where_the_source_plate_stands():
+    """A plate's index says neither its colour nor its place (both drawn per episode): the oracle gives
+    the slot the source plate stands at, and refuses an episode that did not record it."""
+    for seed in range(4):
+        env = make_env("ReturnToContainer-v0", "quick", render_every=10**9)
+        env.reset(seed=seed)
+        task = env.task
+        slot = int(np.argmax(task.oracle_features(0)))
+        nearest = int(np.argmin(np.abs(task.slot_x - task.plate_xy[task.hidden["source_plate"], 0])))
+        env.close()
+        assert slot == nearest
+    old = {k: v for k, v in task.hidden.items() if k != "source_slot"}
+    with pytest.raises(ValueError, match="source_slot.*collect the demonstrations again"):
+        replay_task("ReturnToContainer-v0", "quick", old, []).oracle_features(0)
 
 
 def test_sentence_encoder_reproduces_all_minilm_l6_v2():

@@ -12,6 +12,7 @@ import pytest
 from halo_policy import cli
 from halo_policy.analysis.browser import find_chromium, render_page
 from halo_policy.analysis.drift import plot_drift
+from halo_policy.analysis.probe import plot_probe
 from halo_policy.analysis.report import build_report
 from halo_policy.analysis.toy import plot_toy
 from halo_policy.data.store import write_json
@@ -50,6 +51,12 @@ def results_dir(tmp_path_factory):
              "policy_histograms": np.ones((4, 5)).tolist(), "expert_histograms": (np.arange(20).reshape(4, 5) + 1).tolist()}
     write_json(d / "drift.json", drift)
     plot_drift(drift, d / "drift.png")
+    probe = {"kind": "halo.probe", "task": "RetrieveObject-v0", "episodes": 50, "folds": 5,
+             "backbone": "efficientnet_lite0@block10", "variables": {"target_slot": {
+                 "first": {"accuracy": 1.0, "chance": 0.62}, "decision": {"accuracy": 0.48, "chance": 0.62},
+                 "curve": {"t": [0.0, 0.5, 1.0], "accuracy": [1.0, 0.48, 1.0], "chance": [0.62] * 3}}}}
+    write_json(d / "probe.json", probe)
+    plot_probe(probe, d / "probe.png")
     toy = {"kind": "halo.toy", "config": {"ks": [1, 2], "contexts": [16], "bits": [1], "steps": 10}, "wall_s": 1.0,
            "cells": [{"k": k, "context": 16, "bits": 1, "accuracy": 0.5 + 0.2 * k, "bit_accuracy": 0.9, "chance": 0.5,
                       "steps": 10} for k in (1, 2)]}
@@ -74,11 +81,11 @@ def test_report_collects_every_kind(results_dir, capsys):
     assert "report written to" in printed
     index = json.loads((results_dir / "report_index.json").read_text())
     assert index["kind"] == "halo.report"
-    for kind in ("job", "bench", "eval", "drift", "toy", "audit", "train", "other"):
+    for kind in ("job", "bench", "eval", "drift", "probe", "toy", "audit", "train", "other"):
         assert index["files"].get(kind), kind
     assert index["videos"] == 1
     page = (results_dir / "report.html").read_text()
-    for text in ("Main job", "Benchmark", "Closed-loop evaluations", "Drift", "Toy study", "VQA audits",
+    for text in ("Main job", "Benchmark", "Closed-loop evaluations", "Drift", "Probe", "0.48", "Toy study", "VQA audits",
                  "Training", "Rollout videos", "standard_transformer", "0.110", "SfSxSf"):
         assert text in page, text
     assert "<video" in page and "bench/results.md" in page and "memory: wrong cover" in page
@@ -93,7 +100,7 @@ def test_report_renders_in_headless_chromium(results_dir, tmp_path):
     shot = tmp_path / "shot.png"
     seen = render_page(index["html"], shot, width=1200, height=1400)
     assert seen["title"].startswith("HALO report")
-    assert seen["images_total"] == 4 and seen["images_loaded"] == seen["images_total"], seen["images"]
+    assert seen["images_total"] == 5 and seen["images_loaded"] == seen["images_total"], seen["images"]
     assert seen["console_errors"] == []
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"

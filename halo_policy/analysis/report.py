@@ -4,7 +4,8 @@ Recognised (searched recursively; anything else is listed, not parsed):
 - the main job's report.json / report.png (`halo run`): a table per task and policy;
 - bench results.json / results.md (`halo bench`): records of task x policy x seed;
 - evaluation results (`halo eval`: success_rate, ci95, outcomes, failure shares, episodes);
-- drift, toy and explain outputs (`halo drift`, `halo toy`, `halo explain`: their "kind" field);
+- drift, probe, toy and explain outputs (`halo drift`, `halo probe`, `halo toy`, `halo explain`: their "kind"
+  field);
 - VQA audits (*.audit.json with the *.audit.png beside it);
 - training summaries (train_summary.json);
 - rollout videos (*.mp4) and every other PNG.
@@ -180,6 +181,16 @@ def build_report(directory, out=None) -> dict[str, Any]:
         body += "".join(page.img(p.with_suffix(".png"), rel_name(p.with_suffix(".png")))
                         for p, _ in drifts if p.with_suffix(".png").is_file())
         page.add("Drift: Jensen-Shannon divergence to the expert", body)
+
+    # probe
+    probes = jsons.get("probe", [])
+    if probes:
+        rows = [[d.get("task"), name, v["first"]["accuracy"], v["decision"]["accuracy"], v["decision"]["chance"],
+                 d.get("episodes"), rel_name(p)] for p, d in probes for name, v in d.get("variables", {}).items()]
+        body = _table(["task", "variable", "first frame", "decision frame", "chance", "episodes", "file"], rows)
+        body += "".join(page.img(p.with_suffix(".png"), rel_name(p.with_suffix(".png")))
+                        for p, _ in probes if p.with_suffix(".png").is_file())
+        page.add("Probe: the hidden state in one frame's frozen features", body)
 
     # toy
     body = ""

@@ -81,7 +81,8 @@ class ReturnToContainer(Task):
             leftmost = int(np.argmin(self.plate_xy[:, 0]))
             others = [i for i in range(K) if i != leftmost]
             source = leftmost if rng.random() < self.config.spurious else int(others[rng.integers(len(others))])
-        self.hidden = {"source_plate": source, "num_plates": K}
+        # the plate's index names no colour or place (both are drawn per episode); its slot does
+        self.hidden = {"source_plate": source, "num_plates": K, "source_slot": int(slots[source])}
         start = self.plate_xy[source] + rng.uniform(-0.012, 0.012, 2)
         yaw = rng.uniform(-0.3, 0.3)
         env.set_free_body("block", (*start, PLATE_H + sc.CUBE_HALF), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
@@ -128,7 +129,11 @@ class ReturnToContainer(Task):
     memory_failure = "wrong container: placed on another plate"
 
     def oracle_features(self, step: int) -> np.ndarray:
-        return one_hot(self.hidden["source_plate"])
+        # where the source plate stands: its index alone says nothing a policy can see
+        if "source_slot" not in self.hidden:
+            raise ValueError("this ReturnToContainer episode records no 'source_slot' (collected before it was "
+                             "recorded); collect the demonstrations again for the oracle policy")
+        return one_hot(self.hidden["source_slot"])
 
     def spurious_agreement(self, positions) -> bool | None:
         xs = [positions[f"plate{i}"][0] for i in range(self.hidden["num_plates"])]
