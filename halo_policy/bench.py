@@ -170,18 +170,23 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
             records[c.run_dir] = _run_cell(c)  # reads the saved results back
             bar.update()
     pool_started = time.perf_counter()
+    cell_minutes: list[float] = []
 
     def finish(c, recs: list[dict], finished: int) -> None:
         records[c.run_dir] = recs
         bar.update()
         outcome = ", ".join(f"{r['condition']} {r['success_rate']:.2f}" if "error" not in r else "error" for r in recs)
         bar.set_postfix_str(f"{c.task} {c.policy} s{c.seed}: {outcome}")
-        # a line per cell, for logs (where the bar is off); the time left from the measured pace,
-        # which beats the first estimate when cells stop early at their epoch cap
+        # a line per cell, for logs (where the bar is off); the time left from the cells' own measured
+        # minutes, `jobs` at a time, which beats the first estimate when cells stop early at their
+        # epoch cap (the pool's wall time per finished cell counts the cells still running as nothing)
         elapsed = (time.perf_counter() - pool_started) / 60
+        cell_minutes.append(sum(r.get("train_minutes", 0) + r.get("eval_seconds", 0) / 60
+                                for r in recs if "error" not in r))
+        left = sum(cell_minutes) / len(cell_minutes) * (len(todo) - finished) / spec.jobs
         (bar.write if spec.progress else say)(
             f"[{finished}/{len(todo)}] {c.task} {c.policy} seed {c.seed}: {outcome}; "
-            f"{elapsed:.0f} min so far, about {elapsed / finished * (len(todo) - finished):.0f} min left")
+            f"{elapsed:.0f} min so far, about {left:.0f} min left")
 
     if spec.jobs == 1:
         for finished, c in enumerate(todo, 1):
