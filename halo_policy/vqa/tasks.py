@@ -125,7 +125,7 @@ PROFILES: dict[str, TaskProfile] = {
         counted={"blocks had been put in the bin": ("stored_block",)},
     ),
     "HeatStove-v0": TaskProfile(
-        offline_draws=2400,  # short episodes: most draws repeat a question, more are needed for 20k
+        offline_draws=2200,  # short episodes: most draws repeat a question, more are needed for 20k
         description=("The robot presses the button to turn the stove on, lets it heat for T minutes (T is in "
                      "the instruction) and presses the button again to turn it off. The burner does not "
                      "show how long it has been on, so the robot must remember when it turned it on."),
