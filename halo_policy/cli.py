@@ -205,17 +205,21 @@ def _int_list(text: str) -> tuple[int, ...]:
         raise ValueError(f"expected comma-separated integers such as 1,2,4, got {text!r}") from None
 
 
+def _show_and_save(result: dict, out: Path, format_fn, plot_fn) -> None:
+    """An analysis command's ending: the table printed, the same figures as JSON, the plot beside it."""
+    print(format_fn(result))
+    _write_json(out, result)
+    png = plot_fn(result, out.with_suffix(".png"))
+    print(f"written to {out} and {png}")
+
+
 def _cmd_drift(args) -> None:
     from halo_policy.analysis.drift import drift, format_drift, plot_drift
 
     result = drift(args.run, task=args.task, data=args.data, episodes=args.episodes, bins=args.bins,
                    weights=args.weights, workers=args.workers, max_steps=args.max_steps,
                    progress=not args.no_progress)
-    out = Path(args.out) if args.out else Path(args.run) / "drift.json"
-    print(format_drift(result))
-    _write_json(out, result)
-    png = plot_drift(result, out.with_suffix(".png"))
-    print(f"written to {out} and {png}")
+    _show_and_save(result, Path(args.out) if args.out else Path(args.run) / "drift.json", format_drift, plot_drift)
 
 
 def _cmd_probe(args) -> None:
@@ -223,11 +227,7 @@ def _cmd_probe(args) -> None:
 
     result = probe(args.data, backbone=args.backbone, weights=args.weights, bins=args.bins, folds=args.folds,
                    progress=not args.no_progress)
-    out = Path(args.out) if args.out else Path(args.data) / "probe.json"
-    print(format_probe(result))
-    _write_json(out, result)
-    png = plot_probe(result, out.with_suffix(".png"))
-    print(f"written to {out} and {png}")
+    _show_and_save(result, Path(args.out) if args.out else Path(args.data) / "probe.json", format_probe, plot_probe)
 
 
 def _cmd_toy(args) -> None:
@@ -236,11 +236,7 @@ def _cmd_toy(args) -> None:
     cfg = ToyConfig(ks=_int_list(args.k), contexts=_int_list(args.context), bits=_int_list(args.bits),
                     steps=args.steps, seed=args.seed)
     result = run_toy(cfg, progress=not args.no_progress, workers=args.workers)
-    print(format_toy(result))
-    out = Path(args.out)
-    _write_json(out, result)
-    png = plot_toy(result, out.with_suffix(".png"))
-    print(f"written to {out} and {png}")
+    _show_and_save(result, Path(args.out), format_toy, plot_toy)
 
 
 def _cmd_explain(args) -> None:
