@@ -11,7 +11,7 @@ variable from ONE frame per episode, scored by k-fold cross-validation over epis
 - ``bins`` points of normalised episode time (frame round(f * (F - 1)) for f in [0, 1]).
 
 Variables: every entry of the episodes' ``hidden`` record that takes 2 to :data:`MAX_CLASSES` values
-across the dataset (RetrieveObject's ``target_slot``, ReturnToContainer's ``source_plate``, ...), and
+across the dataset (RetrieveObject's ``target_slot``, ReturnToContainer's ``source_slot``, ...), and
 ``events_so_far``, the number of task events before each frame (blocks stored, stove switched).
 High accuracy at the first frame and chance at the decision frame is what a memory task should show.
 The majority share is the chance level. Accuracy well above chance where a policy fails says the
@@ -64,11 +64,8 @@ def cv_accuracy(x: np.ndarray, y: np.ndarray, folds: int = 5, l2: float = 1e-2, 
     return hits / n
 
 
-def _episodes(data: Path, cache) -> list[dict[str, Any]]:
+def _episodes(store, cache) -> list[dict[str, Any]]:
     """Per episode: frame features (F, D), frame steps, decision frame, hidden values, event steps."""
-    from halo_policy.data import DatasetStore
-
-    store = DatasetStore(data)
     out = []
     for i in cache.episode_indices:
         with store.open_episode(i) as ep:
@@ -104,48 +101,42 @@ def _variables(eps: list[dict]) -> list[str]:
 def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None, bins: int = 10,
           folds: int = 5, progress: bool = True) -> dict[str, Any]:
     """The probe's figures for dataset `data` (its feature cache is built if missing)."""
+    from halo_policy.data import DatasetStore
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.vision import build_backbone
 
     t0 = time.perf_counter()
     data = Path(data)
     cache = build_cache(data, build_backbone(backbone, weights), progress=progress)
-    eps = _episodes(data, cache)
+    store = DatasetStore(data)
+    eps = _episodes(store, cache)
     names = _variables(eps)
     if not names:
         raise ValueError(f"{data}: no hidden variable takes 2-{MAX_CLASSES} values across its episodes, "
                          "and there are no task events: nothing to probe")
     grid = np.linspace(0, 1, bins + 1)
-    points = [("first", lambda e: 0), ("decision", lambda e: e["decision_frame"])]
-    points += [(f"t={f:.2f}", lambda e, f=f: int(round(f * (len(e["steps"]) - 1)))) for f in grid]
+
+    def score(name: str, frames: list[int]) -> dict[str, Any]:
+        """The probe of `name` from frame frames[i] of episode i."""
+        y = np.array([_label(e, name, f) for e, f in zip(eps, frames)])
+        x = np.stack([e["features"][f] for e, f in zip(eps, frames)])
+        counts = np.unique(y, return_counts=True)[1]
+        acc = cv_accuracy(x, y, folds) if len(counts) > 1 else 1.0
+        return {"accuracy": round(acc, 3), "chance": round(float(counts.max() / len(y)), 3), "classes": len(counts)}
+
     variables = {}
     for name in names:
-        row: dict[str, Any] = {}
-        for label, frame_of in points:
-            frames = [frame_of(e) for e in eps]
-            y = np.array([_label(e, name, f) for e, f in zip(eps, frames)])
-            x = np.stack([e["features"][f] for e, f in zip(eps, frames)])
-            chance = float(np.unique(y, return_counts=True)[1].max() / len(y))
-            acc = cv_accuracy(x, y, folds) if len(np.unique(y)) > 1 else 1.0
-            row[label] = {"accuracy": round(acc, 3), "chance": round(chance, 3), "classes": int(len(np.unique(y)))}
-        variables[name] = {
-            "first": row["first"], "decision": row["decision"],
-            "curve": {"t": [round(float(f), 3) for f in grid],
-                      "accuracy": [row[f"t={f:.2f}"]["accuracy"] for f in grid],
-                      "chance": [row[f"t={f:.2f}"]["chance"] for f in grid]},
+        curve = [score(name, [int(round(f * (len(e["steps"]) - 1))) for e in eps]) for f in grid]
+        v = variables[name] = {
+            "first": score(name, [0] * len(eps)), "decision": score(name, [e["decision_frame"] for e in eps]),
+            "curve": {"t": [round(float(f), 3) for f in grid], "accuracy": [c["accuracy"] for c in curve],
+                      "chance": [c["chance"] for c in curve]},
         }
         if progress:
-            print(f"  {name}: first {row['first']['accuracy']:.2f}, decision {row['decision']['accuracy']:.2f}",
-                  flush=True)
-    return {"kind": KIND, "data": str(data), "task": _task(data),
+            print(f"  {name}: first {v['first']['accuracy']:.2f}, decision {v['decision']['accuracy']:.2f}", flush=True)
+    return {"kind": KIND, "data": str(data), "task": str(store.read_manifest().get("task", "?")),
             "backbone": cache.identity, "episodes": len(eps), "folds": folds, "features": int(eps[0]["features"].shape[1]),
             "variables": variables, "seconds": round(time.perf_counter() - t0, 2)}
-
-
-def _task(data: Path) -> str:
-    from halo_policy.data import DatasetStore
-
-    return str(DatasetStore(data).read_manifest().get("task", "?"))
 
 
 def format_probe(result: dict[str, Any]) -> str:

@@ -507,7 +507,7 @@ class Auditor:
     def _elapsed(self, q, s: int) -> int | None:
         """Frames from the first frame after the named event's first occurrence to frame s (None: not yet)."""
         gt = self.gt
-        event, sure = self.vocab.match_event(q)
+        event, _ = self.vocab.match_event(q)
         if event is None:
             raise _Unanswerable("names no task event to count frames since", "elapsed")
         steps = [st for e, st in gt.events if e == event]
@@ -515,7 +515,7 @@ class Auditor:
             raise _Hallucinated(f"asks about {event_words(event)!r}, which never happened", "elapsed")
         if steps[0] > gt.steps[s]:
             return None
-        return s - min(i for i, st in enumerate(gt.steps) if st >= steps[0])
+        return s - gt.frame_span(steps[0])[1]
 
     def _location(self, q, a, s, is_na):
         gt = self.gt
