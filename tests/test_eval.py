@@ -122,7 +122,7 @@ def make_run(path, feature_dim, n_tokens, backbone="efficientnet_lite0", train_s
     write_config(path, {"policy": policy.config.to_dict(), "train": {},
                         "data": {"task": TASK, "preset": "quick", "image_size": 64,
                                  "backbone": {"name": backbone, "weights": None},
-                                 "train_seeds": list(train_seeds)}})
+                                 "train_seeds": list(train_seeds), "frame_every": STRIDE}})
     save_weights(path / BEST, policy)
     save_weights(path / LAST, policy)
     return path
@@ -290,8 +290,18 @@ def test_stand_in_evaluate_deterministic_with_video(stand_in_run, tmp_path):
     path = videos / "seed_5000.mp4"
     assert a["episodes"][0]["video"] == str(path) and path.stat().st_size > 0
     assert torch.get_num_threads() == threads  # the in-process run's 1 thread is undone afterwards
-    c = evaluate(stand_in_run, episodes=1, seed=5_000, progress=False, max_steps=MAX_STEPS, replan=4)
+    with pytest.warns(UserWarning, match=f"trained on frames every {STRIDE} steps"):  # between its frames
+        c = evaluate(stand_in_run, episodes=1, seed=5_000, progress=False, max_steps=MAX_STEPS, replan=4)
     assert c["replan"] == 4 and a["replan"] == STRIDE and c["episodes"][0]["queries"] == 5
+
+
+def test_replanning_between_the_training_frames_is_flagged():
+    from halo_policy.eval.runner import untrained_offsets_warning
+
+    assert "--frame-every 4 and retrain" in untrained_offsets_warning(4, 8, 8)
+    assert "--frame-every 2" in untrained_offsets_warning(2, 8, 4)
+    for replan, frame_every in ((8, 8), (4, 4), (4, 2), (2, 1), (4, None)):  # covered, or not recorded
+        assert untrained_offsets_warning(replan, 8, frame_every) is None
 
 
 def test_training_seeds_refused(stand_in_run):

@@ -21,6 +21,7 @@ import hashlib
 import math
 import multiprocessing as mp
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -82,6 +83,17 @@ def _data_config(config: dict, run_dir) -> dict:
     if missing:
         raise ValueError(f"{run_dir}/config.json: data section lacks {missing}")
     return data
+
+
+def untrained_offsets_warning(replan: int, stride: int, frame_every: int | None) -> str | None:
+    """A warning when queries between memory strides fall on step offsets that the training data
+    had no frames at (a policy trained on frames every `stride` steps, asked every `replan`);
+    None when they are covered or the run does not record its data's `frame_every`."""
+    if frame_every is None or replan >= stride or replan % int(frame_every) == 0:
+        return None
+    return (f"--replan {replan} queries the policy {replan} steps after a memory entry, but it was trained on "
+            f"frames every {frame_every} steps, so those queries are out of its training distribution; "
+            f"collect with --frame-every {math.gcd(replan, stride)} and retrain, or use --replan {stride}")
 
 
 def load_run(run_dir, task: str | None = None, weights: str = "last"):
@@ -448,6 +460,9 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     backbone = load_backbone(name, backbone_weights)
     agent = ClosedLoopAgent(policy, backbone, ensemble, replan)
     agent.check(spec.image_size)
+    warning = untrained_offsets_warning(agent.replan, stride, data.get("frame_every"))
+    if warning:
+        warnings.warn(warning, stacklevel=2)
     backbone_id = backbone.identity() if callable(getattr(backbone, "identity", None)) else name
     workers = min(workers, episodes)
     bar = tqdm(total=episodes, desc=f"eval {run_task}", unit="ep", disable=not progress, leave=False)

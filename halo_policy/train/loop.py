@@ -238,6 +238,8 @@ def train(spec: TrainSpec) -> dict:
             "vqa": None if spec.vqa is None else str(Path(spec.vqa).resolve()),
             "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
                      "preset": manifest.get("preset"), "image_size": image_size,
+                     # the query offsets the policy saw in training: `halo eval --replan` checks it
+                     "frame_every": manifest.get("frame_every"),
                      "backbone": {"name": spec.backbone, "weights": spec.backbone_weights,
                                   "identity": cache.identity},
                      "train_seeds": [int(manifest.get("seed", 0)),
