@@ -11,6 +11,8 @@
 Memory and the action queue live inside: every ``stride`` calls (8) one query encodes the cameras with
 the run's frozen backbone, writes the previous observation and the ``stride`` actions returned since
 into the memory, and predicts a chunk; the calls in between pop the queued actions (microseconds).
+``DeployConfig.replan`` and ``ensemble`` are ``halo eval``'s ``--replan`` and ``--ensemble``: queries
+between the strides (reading the memory, not writing it) and blended overlapping chunks.
 Every action ``select_action`` returns is assumed executed. The query itself is
 :class:`halo_policy.eval.runner.ClosedLoopAgent`'s, the same code as ``halo eval``; only the mapping
 from your observation dict to the policy's inputs (camera keys, proprio key, image layout and size,
@@ -43,6 +45,8 @@ class DeployConfig:
     weights: str = "last"  # or "best" (best validation l1)
     device: str = "cpu"
     threads: int | None = None  # torch threads for inference; None leaves torch's setting
+    replan: int | None = None  # calls between queries, a divisor of the stride (`halo eval --replan`); None: the stride
+    ensemble: float | None = None  # chunk ensembling decay (`halo eval --ensemble`); None: the newest chunk alone
 
     def __post_init__(self):
         missing = [c for c in CAMERAS if c not in self.cameras]
@@ -52,7 +56,7 @@ class DeployConfig:
         extra = sorted(set(self.cameras) - set(CAMERAS))
         if extra:
             raise ValueError(f"DeployConfig.cameras: the policy has no camera(s) {extra}; it reads {list(CAMERAS)}")
-        for name in ("proprio_dim", "action_dim", "image_size", "threads"):
+        for name in ("proprio_dim", "action_dim", "image_size", "threads", "replan"):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"DeployConfig.{name} must be >= 1, got {v}")
@@ -116,7 +120,10 @@ class HaloPolicy:
 
         import torch
 
-        from halo_policy.eval.runner import ClosedLoopAgent, _backbone_fields, load_backbone, weights_file
+        import warnings
+
+        from halo_policy.eval.runner import (ClosedLoopAgent, _backbone_fields, load_backbone,
+                                             untrained_offsets_warning, weights_file)
         from halo_policy.train.checkpoint import load_policy
 
         config = dataclasses.replace(config or DeployConfig(), **overrides) if overrides else (config or DeployConfig())
@@ -132,8 +139,11 @@ class HaloPolicy:
         if config.device != "cpu":
             policy.to(config.device)
             backbone.to(config.device)
-        agent = ClosedLoopAgent(policy, backbone)
+        agent = ClosedLoopAgent(policy, backbone, config.ensemble, config.replan)
         agent.check(int(data.get("image_size", 64)))  # backbone fits the policy; warms both up
+        warning = untrained_offsets_warning(agent.replan, agent.stride, data.get("frame_every"))
+        if warning:
+            warnings.warn(warning.replace("--replan", "DeployConfig.replan"), stacklevel=2)
         return cls(agent, run_config, config, run)
 
     def _manifest(self) -> dict:
@@ -168,7 +178,8 @@ class HaloPolicy:
         """Start an episode: clears the memory and the action queue."""
         self.agent.policy.reset()
         self._queue: deque[np.ndarray] = deque()
-        self._since: np.ndarray | None = None
+        self._recent: deque[np.ndarray] = deque(maxlen=self.stride)  # the last stride's returned actions
+        self._planned = 0  # actions returned by queries so far, all assumed executed
         self.steps = 0
 
     def _inputs(self, obs: dict) -> dict:
@@ -192,19 +203,23 @@ class HaloPolicy:
         return mapped
 
     def predict_action_chunk(self, obs: dict, instruction: str | None = None) -> np.ndarray:
-        """One query now: the next ``stride`` actions (stride, A), assumed all executed before the next query."""
+        """One query now: the next ``replan`` actions (replan, A; replan is the stride unless
+        DeployConfig.replan says otherwise), assumed all executed before the next query."""
         text = instruction or self.instruction
         if not text:
             raise ValueError("no instruction: the run's dataset is not at hand; pass DeployConfig(instruction=...) "
                              "or select_action(obs, instruction=...)")
         t0 = time.perf_counter()
-        chunk, _, _ = self.agent.query(self._inputs(obs), text, self._since)
+        offset = self._planned % self.stride  # 0: a memory stride, whose query writes the memory
+        since = np.stack(self._recent) if self._planned and offset == 0 else None
+        chunk, _, _ = self.agent.query(self._inputs(obs), text, since, offset)
         self.latencies_ms.append(1e3 * (time.perf_counter() - t0))
-        self._since = chunk
+        self._recent.extend(chunk)
+        self._planned += len(chunk)
         return chunk
 
     def select_action(self, obs: dict, instruction: str | None = None) -> np.ndarray:
-        """The action (A,) to execute now; queries the policy every ``stride`` calls."""
+        """The action (A,) to execute now; queries the policy every ``stride`` (or ``replan``) calls."""
         if not self._queue:
             self._queue.extend(self.predict_action_chunk(obs, instruction))
         self.steps += 1
@@ -214,4 +229,4 @@ class HaloPolicy:
         c = self.agent.policy.config
         return (f"HaloPolicy(run={str(self.run_dir)!r}, policy={c.policy!r}, cameras={self.config.cameras}, "
                 f"proprio_dim={self.proprio_dim}, action_dim={self.action_dim}, image_size={self.image_size}, "
-                f"stride={self.stride}, fps={self.fps:g})")
+                f"stride={self.stride}, replan={self.agent.replan}, fps={self.fps:g})")

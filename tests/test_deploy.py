@@ -121,6 +121,34 @@ def test_deploy_equals_the_closed_loop_agent(run_dir):
     np.testing.assert_allclose(np.stack(mine), np.stack(ref), atol=1e-6)
 
 
+def test_replanning_deploy_equals_the_closed_loop_episode(run_dir):
+    """replan=4: a query every 4 calls; the stride's queries get the 8 actions returned since, the
+    ones in between read the memory at offset 4, exactly as `run_episode` drives the agent."""
+    from halo_policy.eval.runner import ClosedLoopAgent
+
+    policy = HaloPolicy.from_pretrained(run_dir, CONFIG, replan=4)
+    assert policy.agent.replan == 4 and "replan=4" in repr(policy)
+    mine = drive(policy, steps=20, seed=9)
+    assert len(policy.latencies_ms) == 5
+    agent = ClosedLoopAgent(policy.agent.policy, policy.agent.backbone, replan=4)
+    agent.policy.reset()
+    env = gym.make("Reacher-v5", **REACHER)
+    obs, _ = env.reset(seed=9)
+    ref: list[np.ndarray] = []
+    while len(ref) < 20:
+        img, offset = env.render(), len(ref) % policy.stride
+        since = np.stack(ref[-policy.stride:]) if ref and offset == 0 else None
+        chunk, _, _ = agent.query({"agentview": img, "wrist": img, "proprio": obs.astype(np.float32)},
+                                  "reach the red target", since, offset)
+        for a in chunk:
+            ref.append(a)
+            obs, *_ = env.step(a)
+    env.close()
+    np.testing.assert_allclose(mine, np.stack(ref)[:20], atol=1e-6)
+    with pytest.raises(ValueError, match="replan must divide the memory stride 8"):
+        HaloPolicy.from_pretrained(run_dir, CONFIG, replan=3)
+
+
 def test_other_image_sizes_and_clear_errors(run_dir):
     policy = HaloPolicy.from_pretrained(run_dir, CONFIG)
     assert drive(policy, steps=9, size=96).shape == (9, 2)  # 96 px renders are resized to the run's 64
