@@ -291,10 +291,9 @@ def format_tables(results: dict) -> str:
 
 def plot_results(results: dict, path: Path) -> Path:
     """Success per task (groups) and policy (bars), with the pooled 95% Wilson interval."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     tasks, conditions = results["tasks"], results.get("conditions", ["clean"])
     policies = [(p, c) for c in conditions for p in results["policies"]]
@@ -314,8 +313,4 @@ def plot_results(results: dict, path: Path) -> Path:
     ax.set_title(f"halo bench ({results['preset']}): {results['eval_episodes']} episodes per cell, "
                  f"seeds {', '.join(map(str, results['seeds']))}", fontsize=10)
     ax.legend(fontsize=8, ncol=min(len(policies), 4))
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

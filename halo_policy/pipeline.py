@@ -94,12 +94,11 @@ def format_report(report: dict[str, Any]) -> str:
 
 def plot_report(report: dict[str, Any], path: Path) -> Path:
     """Success rate per task and policy with the 95% Wilson interval, as a bar chart."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
+    from halo_policy.plotting import pyplot, save_figure
+
+    plt = pyplot()
     tasks = list(report["tasks"])
     x = np.arange(len(tasks))
     fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks) + 2), 3.8))
@@ -115,8 +114,4 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
     ax.set_title(f"closed-loop success, {report['eval_episodes']} episodes per task\n"
                  f"({report['episodes']} demonstrations per task, preset {report['preset']})", fontsize=10)
     ax.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

@@ -128,10 +128,9 @@ def _null():
 
 def plot_attribution(a: dict, frames: dict, path: Path, task: str, top: int = 7) -> Path:
     """The current frame and the history frames with the largest shares, Grad-CAM over each camera."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     cams = np.asarray(a["cams"])  # (F, C, h, w)
     share = np.asarray(a["frame_share"])
@@ -160,8 +159,4 @@ def plot_attribution(a: dict, frames: dict, path: Path, task: str, top: int = 7)
                 ax.set_ylabel(cam, fontsize=7)
     fig.suptitle(f"{task}: Grad-CAM for the action at step {a['step']} (target {a['target']}, "
                  f"{a['gradient']} gradient)", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)

@@ -215,10 +215,9 @@ def format_drift(result: dict[str, Any]) -> str:
 
 def plot_drift(result: dict[str, Any], path: Path) -> Path:
     """Marginal action histograms per dimension, policy against expert."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     edges = np.asarray(result["bin_edges"])
     centres, width = 0.5 * (edges[1:] + edges[:-1]), edges[1] - edges[0]
@@ -235,9 +234,4 @@ def plot_drift(result: dict[str, Any], path: Path) -> Path:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{result['task']} {result['policy']}: joint JSD {result['js_divergence']:.3f} "
                  f"({result['num_episodes']} episodes from the demonstrations' initial states)", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

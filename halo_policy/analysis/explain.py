@@ -244,10 +244,9 @@ def _action_text(actions: np.ndarray, start: int, stride: int) -> str:
 
 def plot_view(query: dict, frames: dict, actions: np.ndarray, stride: int, path: Path, top: int, task: str) -> Path:
     """One decision point: the current views, then per retrieval layer its top entries."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     layers = [layer for layer in query["layers"] if layer["merged"]]
     cols = 1 + top
@@ -282,20 +281,15 @@ def plot_view(query: dict, frames: dict, actions: np.ndarray, stride: int, path:
                          fontsize=6)
     fig.suptitle(f"{task}: decision at step {query['step']}, {query['memory_entries']} entries in memory "
                  f"(w weight, s score, h heads)", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_timeline(queries, events, E, cams, stride, path: Path, res: dict, task: str, cfg) -> Path:
     """Decision time (x) against the time of the entries selected (y), one marker per entry and
     kind, size and colour by mean weight over the last retrieval layer's heads."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     kinds = cams + ["actions"]
     marks = dict(zip(kinds, ("o", "s", "^", "D", "v")))
@@ -328,11 +322,7 @@ def plot_timeline(queries, events, E, cams, stride, path: Path, res: dict, task:
         ax.legend(fontsize=7, loc="upper left")
     ax.set_title(f"{task}, seed {res['seed']}: {cfg.policy} ({cfg.attention}, k={cfg.k}) "
                  f"{'success' if res['success'] else 'failure'} in {res['steps']} steps", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def write_explain_html(result: dict, path: Path) -> Path:

@@ -150,10 +150,9 @@ def format_probe(result: dict[str, Any]) -> str:
 
 
 def plot_probe(result: dict[str, Any], path: Path) -> Path:
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6.4, 4))
     for i, (name, v) in enumerate(result["variables"].items()):
@@ -165,8 +164,4 @@ def plot_probe(result: dict[str, Any], path: Path) -> Path:
     ax.set_ylim(0, 1.05)
     ax.set_title(f"{result['task']}: hidden state read from one frame ({result['backbone']})", fontsize=9)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

@@ -234,10 +234,9 @@ def format_toy(result: dict[str, Any]) -> str:
 
 def plot_toy(result: dict[str, Any], path: Path) -> Path:
     """Heat map per bits value (rows N, columns k), colour = exact-answer accuracy."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     cfg = result["config"]
     nb = len(cfg["bits"])
@@ -257,8 +256,4 @@ def plot_toy(result: dict[str, Any], path: Path) -> Path:
     axes[0][0].set_ylabel("context N")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="accuracy")
     fig.suptitle(f"toy retrieval: top-k memory transformer, {cfg['steps']} updates per cell at most", fontsize=9, y=1.03)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110, layout=False, bbox_inches="tight")

@@ -696,10 +696,9 @@ def format_audit(report: dict[str, Any], subset: str = "all") -> str:
 
 def plot_audit(report: dict[str, Any], path: str | Path, subset: str = "all") -> Path:
     """Stacked bars per family of the correct / wrong / hallucinated / N/A shares, as a PNG."""
-    import matplotlib
+    from halo_policy.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     table = report[subset]
     names = [*table["per_family"], "all"]
@@ -718,12 +717,7 @@ def plot_audit(report: dict[str, Any], path: str | Path, subset: str = "all") ->
     ax.set_title(f"VQA audit: {label(report)}", fontsize=10)
     ax.legend(ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.25 if len(names) < 4 else -0.12),
               frameon=False, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def audit_paths(file: str | Path) -> tuple[Path, Path]:
