@@ -264,6 +264,21 @@ def _table(results: dict, policies: list[str], condition: str) -> list[str]:
     return lines
 
 
+def _epochs_table(results: dict, policies: list[str], condition: str) -> list[str]:
+    """Epochs each cell trained (mean over seeds): under a time cap a slower machine or a heavier
+    policy trains fewer, which the success columns alone do not show."""
+    tasks = results["tasks"]
+    lines = ["| method | " + " | ".join(t.removesuffix("-v0") for t in tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
+    for p in policies:
+        row = []
+        for t in tasks:
+            eps = [r["epochs"] for r in results["records"] if r["task"] == t and r["policy"] == p
+                   and r.get("condition", "clean") == condition and r.get("epochs") is not None]
+            row.append(f"{np.mean(eps):.0f}" if eps else "n/a")
+        lines.append(f"| {p} | " + " | ".join(row) + " |")
+    return lines
+
+
 def format_tables(results: dict) -> str:
     """results.md: Table I (methods) and Table III (retrieval ablations, with halo for reference)."""
     ablations = [p for p in results["policies"] if p.partition(":")[0] in ABLATION_POLICIES or ":" in p]
@@ -282,6 +297,7 @@ def format_tables(results: dict) -> str:
         if ablations:
             ref = [p for p in ("halo",) if p in results["policies"]]
             out += [f"## Table III{tag}: retrieval ablations", "", *_table(results, ref + ablations, condition), ""]
+        out += [f"## Epochs trained per cell{tag}", "", *_epochs_table(results, methods + ablations, condition), ""]
     failed = [r for r in results["records"] if "error" in r]
     if failed:
         out += ["## Failed cells", ""] + [f"- {r['task']} {r['policy']} seed {r['seed']} ({r.get('condition')}): "

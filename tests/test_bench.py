@@ -37,6 +37,8 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "Table I" in md and "Table III" in md and "RetrieveObject (spatial)" in md and "Failed cells" in md
     assert md == format_tables(json.loads((tmp_path / "results.json").read_text()))
+    assert f"| halo:k=2 | {records['halo:k=2']['epochs']} |" in md.split("## Epochs trained per cell")[1]
+    assert "| halo:bogus=1 | n/a |" in md  # the failed cell trained nothing
     assert (tmp_path / "results.png").stat().st_size > 1000
     assert any("to run, 2 at a time" in s for s in said)
     assert sorted(s.split("]")[0] for s in said if "min left" in s) == [f"[{i}/5" for i in range(1, 6)]  # a line a cell
