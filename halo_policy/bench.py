@@ -19,13 +19,14 @@ retrieval ablations) and OUT/results.png (success per task and policy with 95% i
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing as mp
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from halo_policy.workers import process_pool
 
 # per preset: demonstrations per task, training minutes per cell, evaluation episodes, cells at a time.
 # quick: 25 cells (5 tasks x 5 policies) in under 3 hours on 2 cores, i.e. ~10 training minutes each
@@ -192,7 +193,7 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
         for finished, c in enumerate(todo, 1):
             finish(c, _run_cell(replace(c, progress=spec.progress)), finished)
     else:
-        with cf.ProcessPoolExecutor(spec.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+        with process_pool(spec.jobs, initializer=_init_worker) as pool:
             futures = {pool.submit(_run_cell, c): c for c in todo}
             for finished, fut in enumerate(cf.as_completed(futures), 1):
                 finish(futures[fut], fut.result(), finished)

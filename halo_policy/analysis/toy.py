@@ -176,8 +176,7 @@ def _cell_job(args) -> dict[str, Any]:
 def run_toy(cfg: ToyConfig, progress: bool = True, say=print, workers: int = 1) -> dict[str, Any]:
     """Every cell of the grid (each seeded by its coordinates, so `workers` processes give the same
     numbers as one); returns {"kind", "config", "cells", "wall_s"}."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
+    from halo_policy.workers import process_pool
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -201,7 +200,7 @@ def run_toy(cfg: ToyConfig, progress: bool = True, say=print, workers: int = 1) 
         finally:
             torch.set_num_threads(threads)
     else:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(workers) as pool:
             for i, cell in enumerate(pool.map(_cell_job, jobs)):
                 cells.append(cell)
                 report(i, cell)

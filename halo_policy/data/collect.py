@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from tqdm import tqdm
 
 from halo_policy.data.store import DatasetError, DatasetStore, episode_filename
 from halo_policy.data.video import write_episode_video
+from halo_policy.workers import process_pool
 
 FRAME_EVERY = 8  # frames kept at the memory stride: the policy renders and encodes that often
 
@@ -163,7 +163,7 @@ def _pool(workers: int):
     if workers == 1:
         return contextlib.nullcontext(None)  # in this process: no spawn cost for one worker
     # spawn: each worker makes its own EGL context; forking one is not safe
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    return process_pool(workers)
 
 
 def _run(pool, fn, spec, indices, desc, progress) -> dict[int, dict]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import hashlib
 import math
-import multiprocessing as mp
 import time
 import warnings
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import torch
 from halo_policy.envs.base import CAMERAS
 from halo_policy.eval.metrics import summarize
 from halo_policy.models import batch_keys as K
+from halo_policy.workers import process_pool
 
 DEFAULT_SEED = 1_000_000
 
@@ -380,8 +380,7 @@ def run_jobs(spec: EvalSpec, fn, jobs: list, workers: int, policy, backbone, bar
             torch.set_num_threads(threads)
         return [results[i] for i in range(len(jobs))]
     # spawn: each worker makes its own rendering context; forking one is not safe
-    pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                  initargs=(spec,))
+    pool = process_pool(workers, initializer=_init_worker, initargs=(spec,))
     try:
         futures = {pool.submit(_worker_call, fn, job): i for i, job in enumerate(jobs)}
         for fut in cf.as_completed(futures):

@@ -107,10 +107,9 @@ def offline_records(descs: list[EpisodeDescription], profile: TaskProfile, quest
     args = [(d, profile, questions_per_episode, seed) for d in descs]
     if workers <= 1 or len(descs) < 2:
         return [r for a in args for r in _episode_records(*a)]
-    import concurrent.futures as cf
-    import multiprocessing as mp
+    from halo_policy.workers import process_pool
 
-    with cf.ProcessPoolExecutor(min(workers, len(descs)), mp_context=mp.get_context("fork")) as pool:
+    with process_pool(min(workers, len(descs)), start="fork") as pool:
         return [r for part in pool.map(_episode_records, *zip(*args), chunksize=4) for r in part]
 
 
