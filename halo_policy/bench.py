@@ -56,6 +56,7 @@ class BenchSpec:
     jobs: int | None = None
     workers: int = 2  # collection workers
     progress: bool = True
+    tables_only: bool = False  # write the tables of the cells done so far; collect, train and evaluate nothing
     train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
 
@@ -155,15 +156,23 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
 
     started = time.perf_counter()
     with_vqa = any(parse_policy(p)[0] in VQA_POLICIES for p in spec.policies)
-    prepared = {(t, split): prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers, vqa=with_vqa,
-                                         progress=spec.progress, say=say,
-                                         augment_copies=spec.train_overrides.get("augment_copies", 2),
-                                         spurious=SPURIOUS_P if split == "spurious" else 0.0)
-                for split in _splits(spec) for t in spec.tasks}
+    if spec.tables_only:  # a done cell reads its saved results back and needs no data
+        from types import SimpleNamespace
+
+        prepared = {(t, split): SimpleNamespace(data=None, questions=None) for split in _splits(spec) for t in spec.tasks}
+    else:
+        prepared = {(t, split): prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers,
+                                             vqa=with_vqa, progress=spec.progress, say=say,
+                                             augment_copies=spec.train_overrides.get("augment_copies", 2),
+                                             spurious=SPURIOUS_P if split == "spurious" else 0.0)
+                    for split in _splits(spec) for t in spec.tasks}
     cells = _cells(spec, prepared)
-    todo = [c for c in cells if not _done(c)]
-    say(f"{len(cells)} cells, {len(cells) - len(todo)} already done; {len(todo)} to run, {spec.jobs} at a time: "
-        f"about {estimate_minutes(spec, len(todo)):.0f} min")
+    todo = [] if spec.tables_only else [c for c in cells if not _done(c)]
+    if spec.tables_only:
+        say(f"{len(cells)} cells, {sum(map(_done, cells))} done; tables of those, nothing run")
+    else:
+        say(f"{len(cells)} cells, {len(cells) - len(todo)} already done; {len(todo)} to run, {spec.jobs} at a time: "
+            f"about {estimate_minutes(spec, len(todo)):.0f} min")
     records: dict[tuple, list] = {}
     bar = tqdm(total=len(cells), desc="bench", unit="cell", disable=not spec.progress)
     for c in cells:
@@ -189,7 +198,7 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
             f"[{finished}/{len(todo)}] {c.task} {c.policy} seed {c.seed}: {outcome}; "
             f"{elapsed:.0f} min so far, about {left:.0f} min left")
 
-    if spec.jobs == 1:
+    if spec.jobs == 1 or not todo:
         for finished, c in enumerate(todo, 1):
             finish(c, _run_cell(replace(c, progress=spec.progress)), finished)
     else:
@@ -198,14 +207,15 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
             for finished, fut in enumerate(cf.as_completed(futures), 1):
                 finish(futures[fut], fut.result(), finished)
     bar.close()
-    ordered = [r for c in cells for r in records[c.run_dir]]
+    ordered = [r for c in cells if c.run_dir in records for r in records[c.run_dir]]
     for r in ordered:
         if "error" in r:
             say(f"cell failed: {r['task']} {r['policy']} seed {r['seed']} ({r['condition']}): {r['error']}")
     results = {"preset": spec.preset, "tasks": spec.tasks, "policies": spec.policies, "seeds": spec.seeds,
                "conditions": spec.conditions,
                "episodes": spec.episodes, "eval_episodes": spec.eval_episodes, "train_minutes": spec.train_minutes,
-               "wall_minutes": (time.perf_counter() - started) / 60, "records": ordered}
+               "wall_minutes": None if spec.tables_only else (time.perf_counter() - started) / 60,
+               "cells": len(cells), "cells_done": len(records), "records": ordered}
     write_json(spec.out / "results.json", results)
     (spec.out / "results.md").write_text(format_tables(results))
     plot_results(results, spec.out / "results.png")
@@ -240,9 +250,9 @@ def aggregate(records: list[dict], task: str, policy: str, condition: str = "cle
             "manipulation_failure_rate": mean_of("manipulation_failure_rate")}
 
 
-def _cell_text(a: dict | None) -> str:
+def _cell_text(a: dict | None, ran: bool) -> str:
     if a is None:
-        return "failed"
+        return "failed" if ran else "not run"
     if a["seeds"] > 1:
         return f"{a['success']:.2f} ± {a['std']:.2f}"
     return f"{a['success']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
@@ -258,9 +268,13 @@ def _table(results: dict, policies: list[str], condition: str) -> list[str]:
     for p in policies:
         aggs = [aggregate(results["records"], t, p, condition) for t in tasks]
         ok = [a for a in aggs if a is not None]
-        avg = lambda key: (f"{np.mean([a[key] for a in ok if a[key] is not None]):.2f}"  # noqa: E731
+        ran = [any(r["task"] == t and r["policy"] == p and r.get("condition", "clean") == condition
+                   for r in results["records"]) for t in tasks]
+        partial = "*" if not all(ran) else ""  # averaged over the tasks run so far
+        avg = lambda key: (f"{np.mean([a[key] for a in ok if a[key] is not None]):.2f}{partial}"  # noqa: E731
                            if ok and any(a[key] is not None for a in ok) else "n/a")
-        lines.append("| " + " | ".join([p, *(_cell_text(a) for a in aggs), avg("success"), avg("decision_accuracy"),
+        lines.append("| " + " | ".join([p, *(_cell_text(a, r) for a, r in zip(aggs, ran)), avg("success"),
+                                        avg("decision_accuracy"),
                                         avg("memory_failure_rate"), avg("manipulation_failure_rate")]) + " |")
     return lines
 
@@ -291,6 +305,9 @@ def format_tables(results: dict) -> str:
            f"seeds {seeds}, {results['train_minutes'] or 'the preset'} training minutes per cell; cells: {cell}. "
            "Decision accuracy: the share of decided episodes whose memory decision was right, pooled over seeds; "
            "it and the failure columns (shares of all episodes, docs/failures.md) are averaged over tasks.", ""]
+    if results.get("cells_done", results.get("cells")) != results.get("cells"):
+        out += [f"**{results['cells_done']} of {results['cells']} cells done**; averages marked * are over the "
+                "tasks run so far.", ""]
     conditions = results.get("conditions", ["clean"])
     for condition in conditions:
         tag = f" ({condition})" if len(conditions) > 1 else ""

@@ -303,7 +303,7 @@ def _cmd_bench(args) -> None:
                      conditions=args.conditions,
                      episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
                      jobs=args.jobs, workers=args.workers, progress=not args.no_progress,
-                     train_overrides={"epochs": args.epochs} if args.epochs else {})
+                     tables_only=args.tables_only, train_overrides={"epochs": args.epochs} if args.epochs else {})
     results = run_bench(spec)
     print()
     print(format_tables(results))
@@ -585,6 +585,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--eval-episodes", type=int, default=None, help="per cell (default 50)")
     b.add_argument("--jobs", type=int, default=None, help="cells trained side by side (quick: 2)")
     b.add_argument("--workers", type=int, default=2, help="collection workers")
+    b.add_argument("--tables-only", action="store_true",
+                   help="write results.json/md/png from the cells done so far (a bench still running, or "
+                        "stopped); collect, train and evaluate nothing")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(fn=_cmd_bench)
     return p

@@ -4,6 +4,7 @@ recorded while the others go on, and a rerun resumes from what is on disk."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -42,6 +43,16 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
     assert (tmp_path / "results.png").stat().st_size > 1000
     assert any("to run, 2 at a time" in s for s in said)
     assert sorted(s.split("]")[0] for s in said if "min left" in s) == [f"[{i}/5" for i in range(1, 6)]  # a line a cell
+
+    said.clear()  # the tables of what is done, with a cell never run, without running anything
+    partial = run_bench(replace(spec, policies=["halo", "strided"], tables_only=True), say=said.append)
+    assert said[0] == "2 cells, 1 done; tables of those, nothing run"
+    assert (partial["cells"], partial["cells_done"], partial["wall_minutes"]) == (2, 1, None)
+    assert [r["policy"] for r in partial["records"]] == ["halo"]
+    assert not (tmp_path / "runs" / TASK / "strided").exists()
+    md = (tmp_path / "results.md").read_text()
+    assert "**1 of 2 cells done**" in md and "| strided | not run | n/a* |" not in md
+    assert "| strided | not run | n/a | n/a | n/a | n/a |" in md
 
     said.clear()
     again = run_bench(spec, say=said.append)  # four cells are done: only the failing one is tried again
