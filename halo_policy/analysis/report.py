@@ -141,7 +141,7 @@ def build_report(directory, out=None) -> dict[str, Any]:
     for p, d in jsons.get("bench", []):
         recs = _bench_records(d)
         keys = [k for k in ("task", "policy", "seed", "success_rate", "ci95", "memory_failure_rate",
-                            "manipulation_failure_rate", "decision_accuracy", "num_episodes", "error")
+                            "manipulation_failure_rate", "decision_accuracy", "episodes", "epochs", "error")
                 if any(k in r for r in recs)]
         body += f"<h3>{_e(rel_name(p))}</h3>" + _table(keys, [[r.get(k) for k in keys] for r in recs])
         png = p.with_suffix(".png")
