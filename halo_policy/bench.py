@@ -167,18 +167,18 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
                                              spurious=SPURIOUS_P if split == "spurious" else 0.0)
                     for split in _splits(spec) for t in spec.tasks}
     cells = _cells(spec, prepared)
-    todo = [] if spec.tables_only else [c for c in cells if not _done(c)]
+    done = [c for c in cells if _done(c)]
+    todo = [] if spec.tables_only else [c for c in cells if c not in done]
     if spec.tables_only:
-        say(f"{len(cells)} cells, {sum(map(_done, cells))} done; tables of those, nothing run")
+        say(f"{len(cells)} cells, {len(done)} done; tables of those, nothing run")
     else:
-        say(f"{len(cells)} cells, {len(cells) - len(todo)} already done; {len(todo)} to run, {spec.jobs} at a time: "
+        say(f"{len(cells)} cells, {len(done)} already done; {len(todo)} to run, {spec.jobs} at a time: "
             f"about {estimate_minutes(spec, len(todo)):.0f} min")
     records: dict[tuple, list] = {}
     bar = tqdm(total=len(cells), desc="bench", unit="cell", disable=not spec.progress)
-    for c in cells:
-        if _done(c):
-            records[c.run_dir] = _run_cell(c)  # reads the saved results back
-            bar.update()
+    for c in done:
+        records[c.run_dir] = _run_cell(c)  # reads the saved results back
+        bar.update()
     pool_started = time.perf_counter()
     cell_minutes: list[float] = []
 
