@@ -56,6 +56,7 @@ def parallel_readouts(policy, batch):
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
+    ("topk", dict(keypoints=0, token_positions=False)),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
@@ -309,3 +310,43 @@ def test_object_centric_memory_streams_like_the_parallel_pass():
     with torch.no_grad():
         again = parallel_readouts(policy, changed)
     torch.testing.assert_close(again[:, 1:], parallel[:, 1:])
+
+
+def test_spatial_keypoints_read_where_a_token_lights_up():
+    from halo_policy.models.policy import SpatialKeypoints
+
+    torch.manual_seed(0)
+    kp = SpatialKeypoints(FEAT, 8, n_tokens=9, num_cameras=1, keypoints=1)
+    with torch.no_grad():  # keypoint 0 scores feature 0 of each token, sharply
+        kp.score[0][1].weight.zero_()
+        kp.score[0][1].weight[0, 0] = 50.0
+        kp.score[0][1].bias.zero_()
+    coords = {}
+    kp.out[0].register_forward_hook(lambda m, args, out: coords.update(xy=args[0]))
+    for place, expected in ((0, (-1.0, -1.0)), (5, (1.0, 0.0)), (7, (0.0, 1.0))):  # row-major on a 3x3 grid
+        tokens = torch.zeros(1, 9, FEAT)
+        tokens[0, place, 0] = 1.0
+        tokens[0, :, 1] = torch.randn(9)  # LayerNorm needs some spread; feature 1 carries no score
+        kp(tokens, 0)
+        torch.testing.assert_close(coords["xy"][0], torch.tensor(expected), atol=0.05, rtol=0)
+    with pytest.raises(ValueError, match="square token grid"):
+        SpatialKeypoints(FEAT, 8, n_tokens=6, num_cameras=1, keypoints=2)
+
+
+def test_runs_saved_before_the_pooling_options_load_without_them():
+    saved = tiny_config().to_dict()
+    for added in ("token_positions", "keypoints"):
+        saved.pop(added)
+    old = PolicyConfig.from_saved(saved)
+    assert old.token_positions is False and old.keypoints == 0
+    policy = HaloPolicy(old)
+    assert policy.pool.positions is None and policy.keypoints is None
+
+
+def test_keypoints_default_on_square_grids_and_off_elsewhere():
+    from halo_policy.models.registry import policy_config
+
+    assert policy_config("halo", feature_dim=FEAT, n_tokens=16).keypoints == 32
+    assert policy_config("halo", feature_dim=FEAT, n_tokens=197).keypoints == 0  # a ViT's grid plus CLS
+    with pytest.raises(ValueError, match="keypoints=0"):
+        HaloPolicy(tiny_config(n_tokens=6, keypoints=4))

@@ -72,6 +72,15 @@ class PolicyConfig:
     # training sets memory_input_dim from the data
     memory_input: str = "images"
     memory_input_dim: int = 0
+    # a learned embedding of each backbone token's place in the image, added before the pooling:
+    # without it the pooled camera embedding is a weighted mean that cannot say *where* the block or
+    # the lit slot is (runs saved before it existed load with False)
+    token_positions: bool = True
+    # spatial-softmax keypoints per camera (robomimic's visual core; 0: none): each a learned score
+    # map over the token grid whose expected (x, y) joins the camera embedding. Frozen features place
+    # the block only to within a token (16 px); these interpolate between tokens. ReturnToContainer,
+    # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7 (README)
+    keypoints: int = 32
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -105,6 +114,11 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_saved(cls, saved: dict) -> "PolicyConfig":
+        """The config a run saved; fields added since then take the value the run was trained with."""
+        return cls(**({"token_positions": False, "keypoints": 0} | saved))
+
 
 def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
     """Sinusoidal embedding of control-step times (any shape) -> (..., d)."""
@@ -117,15 +131,19 @@ def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
 class AttentionPool(nn.Module):
     """Learned-query attention over a camera's backbone tokens -> one embedding."""
 
-    def __init__(self, feature_dim: int, d: int, n_heads: int, num_queries: int):
+    def __init__(self, feature_dim: int, d: int, n_heads: int, num_queries: int, n_tokens: int = 0):
         super().__init__()
         self.proj = nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, d))
         self.queries = nn.Parameter(torch.randn(num_queries, d) * 0.02)
+        # per query (camera) and token place; None: the pooling is blind to where a token lies
+        self.positions = nn.Parameter(torch.randn(num_queries, n_tokens, d) * 0.02) if n_tokens else None
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, tokens: torch.Tensor, which: int) -> torch.Tensor:
         lead, (n, c) = tokens.shape[:-2], tokens.shape[-2:]
         x = self.proj(tokens.reshape(-1, n, c))  # (M, n, d)
+        if self.positions is not None:
+            x = x + self.positions[which]
         q = self.queries[which].expand(x.shape[0], 1, -1)
         y, _ = self.attn(q, x, x, need_weights=False)
         return y.reshape(*lead, -1)
@@ -149,12 +167,36 @@ class TextEncoder(nn.Module):
         return y[:, 0]
 
 
+class SpatialKeypoints(nn.Module):
+    """Per camera: `keypoints` learned score maps over a square token grid, each reduced to its
+    softmax-expected (x, y) in [-1, 1], projected to one embedding (added to the pooled one)."""
+
+    def __init__(self, feature_dim: int, d: int, n_tokens: int, num_cameras: int, keypoints: int):
+        super().__init__()
+        side = math.isqrt(n_tokens)
+        if side * side != n_tokens:
+            raise ValueError(f"PolicyConfig.keypoints needs a square token grid, got {n_tokens} tokens; "
+                             "set keypoints=0 for this backbone")
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, side), torch.linspace(-1, 1, side), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (n, 2)
+        self.score = nn.ModuleList(nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, keypoints))
+                                   for _ in range(num_cameras))
+        self.out = nn.ModuleList(nn.Linear(2 * keypoints, d) for _ in range(num_cameras))
+
+    def forward(self, tokens: torch.Tensor, which: int) -> torch.Tensor:
+        attn = self.score[which](tokens).softmax(dim=-2)  # (..., n, K)
+        coords = torch.einsum("...nk,nc->...kc", attn, self.grid)  # (..., K, 2)
+        return self.out[which](coords.flatten(-2))
+
+
 class HaloPolicy(nn.Module):
     def __init__(self, config: PolicyConfig):
         super().__init__()
         self.config = c = config
         d, C = c.d_model, c.num_cameras
-        self.pool = AttentionPool(c.feature_dim, d, c.n_heads, num_queries=C)
+        self.pool = AttentionPool(c.feature_dim, d, c.n_heads, num_queries=C,
+                                  n_tokens=c.n_tokens if c.token_positions else 0)
+        self.keypoints = (SpatialKeypoints(c.feature_dim, d, c.n_tokens, C, c.keypoints) if c.keypoints else None)
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
         self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
@@ -213,6 +255,8 @@ class HaloPolicy(nn.Module):
         """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d)."""
         C = self.config.num_cameras
         cams = torch.stack([self.pool(features[..., i, :, :], i) for i in range(C)], dim=-2)
+        if self.keypoints is not None:
+            cams = cams + torch.stack([self.keypoints(features[..., i, :, :], i) for i in range(C)], dim=-2)
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 

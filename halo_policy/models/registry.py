@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from halo_policy.models.policy import PolicyConfig
 
@@ -53,6 +54,9 @@ def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig
     unknown = set(overrides) - fields
     if unknown:
         raise ValueError(f"unknown policy option(s) {sorted(unknown)}")
+    n_tokens = overrides.get("n_tokens", 0)
+    if "keypoints" not in overrides and n_tokens and math.isqrt(n_tokens) ** 2 != n_tokens:
+        overrides = overrides | {"keypoints": 0}  # keypoints need a square token grid (a ViT's CLS token breaks it)
     return PolicyConfig(policy=name, **(PRESET_SIZES[preset] | _POLICIES[name] | overrides))
 
 

@@ -179,7 +179,7 @@ def train(spec: TrainSpec) -> dict:
     if spec.resume:
         from halo_policy.models.policy import PolicyConfig
 
-        policy_cfg = PolicyConfig(**policy_cfg_dict)
+        policy_cfg = PolicyConfig.from_saved(policy_cfg_dict)
     else:
         policy_cfg = policy_config(spec.policy, spec.preset, feature_dim=cache.feature_dim,
                                    n_tokens=cache.n_tokens, **spec.policy_overrides)
