@@ -167,14 +167,20 @@ class TextEncoder(nn.Module):
         return y[:, 0]
 
 
+def square_grid_side(n_tokens: int) -> int | None:
+    """The side of a square token grid of `n_tokens`, or None when they do not form one."""
+    side = math.isqrt(n_tokens)
+    return side if side * side == n_tokens else None
+
+
 class SpatialKeypoints(nn.Module):
     """Per camera: `keypoints` learned score maps over a square token grid, each reduced to its
     softmax-expected (x, y) in [-1, 1], projected to one embedding (added to the pooled one)."""
 
     def __init__(self, feature_dim: int, d: int, n_tokens: int, num_cameras: int, keypoints: int):
         super().__init__()
-        side = math.isqrt(n_tokens)
-        if side * side != n_tokens:
+        side = square_grid_side(n_tokens)
+        if side is None:
             raise ValueError(f"PolicyConfig.keypoints needs a square token grid, got {n_tokens} tokens; "
                              "set keypoints=0 for this backbone")
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, side), torch.linspace(-1, 1, side), indexing="ij")
@@ -251,12 +257,15 @@ class HaloPolicy(nn.Module):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
         return emb if self.config.use_time else torch.zeros_like(emb)
 
+    def _camera(self, tokens, which):
+        """One camera's tokens (..., n, f) -> its embedding (..., d): pooled content plus keypoints."""
+        emb = self.pool(tokens, which)
+        return emb if self.keypoints is None else emb + self.keypoints(tokens, which)
+
     def embed_observations(self, features, proprio, steps):
         """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d)."""
         C = self.config.num_cameras
-        cams = torch.stack([self.pool(features[..., i, :, :], i) for i in range(C)], dim=-2)
-        if self.keypoints is not None:
-            cams = cams + torch.stack([self.keypoints(features[..., i, :, :], i) for i in range(C)], dim=-2)
+        cams = torch.stack([self._camera(features[..., i, :, :], i) for i in range(C)], dim=-2)
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 

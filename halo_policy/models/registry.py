@@ -23,9 +23,8 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
-from halo_policy.models.policy import PolicyConfig
+from halo_policy.models.policy import PolicyConfig, square_grid_side
 
 _POLICIES: dict[str, dict] = {}
 
@@ -55,7 +54,7 @@ def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig
     if unknown:
         raise ValueError(f"unknown policy option(s) {sorted(unknown)}")
     n_tokens = overrides.get("n_tokens", 0)
-    if "keypoints" not in overrides and n_tokens and math.isqrt(n_tokens) ** 2 != n_tokens:
+    if "keypoints" not in overrides and n_tokens and square_grid_side(n_tokens) is None:
         overrides = overrides | {"keypoints": 0}  # keypoints need a square token grid (a ViT's CLS token breaks it)
     return PolicyConfig(policy=name, **(PRESET_SIZES[preset] | _POLICIES[name] | overrides))
 
