@@ -57,6 +57,7 @@ def parallel_readouts(policy, batch):
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
+    ("topk", dict(text_tokens=3)),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
@@ -335,12 +336,12 @@ def test_spatial_keypoints_read_where_a_token_lights_up():
 
 def test_runs_saved_before_the_pooling_options_load_without_them():
     saved = tiny_config().to_dict()
-    for added in ("token_positions", "keypoints"):
+    for added in ("token_positions", "keypoints", "text_tokens"):
         saved.pop(added)
     old = PolicyConfig.from_saved(saved)
-    assert old.token_positions is False and old.keypoints == 0
+    assert old.token_positions is False and old.keypoints == 0 and old.text_tokens == 1
     policy = HaloPolicy(old)
-    assert policy.pool.positions is None and policy.keypoints is None
+    assert policy.pool.positions is None and policy.keypoints is None and policy.text.query.shape[1] == 1
 
 
 def test_keypoints_default_on_square_grids_and_off_elsewhere():

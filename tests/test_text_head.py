@@ -26,20 +26,27 @@ def test_answer_vocabulary_round_trip():
     assert len(vocab) == 1 + len({i for a in answers for i in encode_text(a, 16)})
 
 
-def memory_question_batch(B, F_, g, vocab):
+def memory_question_batch(B, F_, g, vocab, opposite_question=False):
     """Episodes whose answer is planted only in frame 0's features; questions asked at the last frames,
-    beyond the local window, with the same question text every time."""
+    beyond the local window, with the same question text every time. `opposite_question`: the second
+    question, at the same frame, has other words and asks for the other answer."""
     label = torch.randint(0, 2, (B,), generator=g)
     feats = torch.randn(B, F_, C, N_TOK, FEAT, generator=g) * 0.1
     feats[:, 0, :, :, 0] += (label.float() * 2 - 1)[:, None, None] * 3.0
     V = 2
-    answers = [torch.as_tensor(vocab.encode(ANSWERS[int(y)], 4)) for y in label]
-    La = max(len(a) for a in answers)
+    wanted = torch.stack([label, 1 - label if opposite_question else label], dim=1)  # (B, V)
+    La = max(len(vocab.encode(a, 4)) for a in ANSWERS)
     ans = torch.zeros(B, V, La, dtype=torch.long)
     amask = torch.zeros(B, V, La, dtype=torch.bool)
-    for b, a in enumerate(answers):
-        ans[b, :, :len(a)], amask[b, :, :len(a)] = a, True
-    v_frames = torch.tensor([F_ - 2, F_ - 1])
+    for b in range(B):
+        for v in range(V):
+            a = torch.as_tensor(vocab.encode(ANSWERS[int(wanted[b, v])], 4))
+            ans[b, v, :len(a)], amask[b, v, :len(a)] = a, True
+    question = torch.full((B, V, 4), 7)
+    if opposite_question:
+        question[:, 1] = torch.tensor([9, 7, 11, 7])
+    # the opposite question comes at the same frame, so its time does not tell it apart either
+    v_frames = torch.tensor([F_ - 1, F_ - 1] if opposite_question else [F_ - 2, F_ - 1])
     proprio = torch.zeros(B, F_, P)
     return {
         K.FEATURES: feats, K.PROPRIO: proprio, K.STRIDE_ACTIONS: torch.zeros(B, F_, STRIDE, A),
@@ -50,28 +57,28 @@ def memory_question_batch(B, F_, g, vocab):
         K.TARGET_ACTIONS: torch.zeros(B, 1, 8, A), K.TARGET_MASK: torch.ones(B, 1, 8, dtype=torch.bool),
         K.VQA_FEATURES: feats[:, v_frames], K.VQA_PROPRIO: proprio[:, v_frames],
         K.VQA_STEPS: (v_frames * STRIDE).expand(B, V).clone(), K.VQA_STRIDES: v_frames.expand(B, V).clone(),
-        K.VQA_QUESTION: torch.full((B, V, 4), 7), K.VQA_QUESTION_MASK: torch.ones(B, V, 4, dtype=torch.bool),
+        K.VQA_QUESTION: question, K.VQA_QUESTION_MASK: torch.ones(B, V, 4, dtype=torch.bool),
         K.VQA_ANSWER: ans, K.VQA_ANSWER_MASK: amask,
-    }, label
+    }, wanted
 
 
-def train_and_score(use_memory: bool, steps: int = 150) -> float:
+def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool = False, **config) -> float:
     torch.manual_seed(0)
     vocab = AnswerVocabulary.from_answers(ANSWERS, 4)
-    policy = HaloPolicy(tiny_config(use_memory=use_memory, answer_vocab=len(vocab), max_answer_tokens=4))
+    policy = HaloPolicy(tiny_config(use_memory=use_memory, answer_vocab=len(vocab), max_answer_tokens=4, **config))
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
     for _ in range(steps):
-        batch, _ = memory_question_batch(16, 8, g, vocab)
+        batch, _ = memory_question_batch(16, 8, g, vocab, opposite_question)
         loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
     policy.eval()
-    batch, label = memory_question_batch(64, 8, torch.Generator().manual_seed(99), vocab)
+    batch, wanted = memory_question_batch(64, 8, torch.Generator().manual_seed(99), vocab, opposite_question)
     answers = policy.answer(batch)  # (B, V, L)
     said = [[vocab.decode(a) for a in per_episode] for per_episode in answers.tolist()]
-    return sum(s == ANSWERS[int(y)] for row, y in zip(said, label) for s in row) / (2 * len(label))
+    return sum(s == ANSWERS[int(y)] for row, ys in zip(said, wanted) for s, y in zip(row, ys)) / wanted.numel()
 
 
 def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory():
@@ -79,3 +86,8 @@ def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory(
     without = train_and_score(False)
     assert with_memory >= 0.95, with_memory
     assert without <= 0.75, without  # chance is 0.5: the current frames carry nothing
+
+
+def test_the_question_words_reach_the_answer_through_several_text_tokens():
+    # the same memory, two questions wanting opposite answers: right only if the words get through
+    assert train_and_score(True, opposite_question=True, text_tokens=3) >= 0.95

@@ -81,11 +81,16 @@ class PolicyConfig:
     # the block only to within a token (16 px); these interpolate between tokens. ReturnToContainer,
     # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7 (README)
     keypoints: int = 32
+    # tokens the instruction (or a VQA question) is pooled into, each a learned query over its Qwen3
+    # tokens. One is a single weighted mean: "Up to frame 10, for how many frames was the stove on?"
+    # must then carry the question's kind and its two digits in one vector
+    text_tokens: int = 1
 
     def __post_init__(self):
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
-        for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens"):
+        for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",
+                     "text_tokens"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
         if self.horizon < self.stride:
@@ -109,7 +114,7 @@ class PolicyConfig:
 
     @property
     def tokens_per_step(self) -> int:
-        return self.num_cameras + 2  # instruction, cameras, readout
+        return self.text_tokens + self.num_cameras + 1  # instruction, cameras, readout
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -117,7 +122,7 @@ class PolicyConfig:
     @classmethod
     def from_saved(cls, saved: dict) -> "PolicyConfig":
         """The config a run saved; fields added since then take the value the run was trained with."""
-        return cls(**({"token_positions": False, "keypoints": 0} | saved))
+        return cls(**({"token_positions": False, "keypoints": 0, "text_tokens": 1} | saved))
 
 
 def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
@@ -150,21 +155,22 @@ class AttentionPool(nn.Module):
 
 
 class TextEncoder(nn.Module):
-    """Instruction (or question) token ids -> one token: hashed embeddings, positions, pooling."""
+    """Instruction (or question) token ids (B, L) -> `num_queries` tokens (B, n, d): hashed
+    embeddings, positions, learned-query pooling."""
 
-    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int):
+    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, num_queries: int = 1):
         super().__init__()
         self.buckets = buckets
         self.embed = nn.Embedding(buckets, d)
         self.pos = nn.Parameter(torch.randn(max_tokens, d) * 0.02)
-        self.query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.query = nn.Parameter(torch.randn(1, num_queries, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         B, L = ids.shape
         x = self.embed(ids % self.buckets) + self.pos[:L]
-        y, _ = self.attn(self.query.expand(B, 1, -1), x, x, key_padding_mask=~mask, need_weights=False)
-        return y[:, 0]
+        y, _ = self.attn(self.query.expand(B, -1, -1), x, x, key_padding_mask=~mask, need_weights=False)
+        return y
 
 
 def square_grid_side(n_tokens: int) -> int | None:
@@ -205,7 +211,7 @@ class HaloPolicy(nn.Module):
         self.keypoints = (SpatialKeypoints(c.feature_dim, d, c.n_tokens, C, c.keypoints) if c.keypoints else None)
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
+        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens)
         self.time_proj = nn.Linear(d, d)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
@@ -280,8 +286,8 @@ class HaloPolicy(nn.Module):
         return self.action_mlp(flat) + self._time(steps) + self.entry_type[-1]
 
     def step_tokens(self, obs_emb, text_emb, steps, oracle=None):
-        """The query step's tokens: instruction, one per camera, readout -> (..., T, d); the oracle
-        policy's privileged features (..., O) are added to the readout."""
+        """The query step's tokens: instruction (text_emb (..., text_tokens, d)), one per camera,
+        readout -> (..., T, d); the oracle policy's privileged features (..., O) are added to the readout."""
         t = self._time(steps)
         readout = self.readout + t
         if self.oracle_proj is not None:
@@ -289,7 +295,7 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {self.config.policy!r} needs the privileged features "
                                  f"({K.QUERY_ORACLE!r} in training, {K.ORACLE!r} in closed loop)")
             readout = readout + self.oracle_proj(oracle)
-        tokens = torch.cat([(text_emb + t)[..., None, :], obs_emb, readout[..., None, :]], dim=-2)
+        tokens = torch.cat([text_emb + t[..., None, :], obs_emb, readout[..., None, :]], dim=-2)
         return tokens + self.step_role
 
     def actions_from(self, readout):
@@ -332,14 +338,14 @@ class HaloPolicy(nn.Module):
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
         obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
-        return self.step_tokens(obs, question.view(B, V, -1), batch[K.VQA_STEPS], blank)
+        return self.step_tokens(obs, question.view(B, V, *question.shape[1:]), batch[K.VQA_STEPS], blank)
 
     def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
         """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
         Action queries and questions share one pass over the memory."""
         c = self.config
         entries, entry_valid = self._memory(batch)
-        text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, d)
+        text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, text_tokens, d)
         q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
