@@ -82,8 +82,8 @@ class PolicyConfig:
     # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7 (README)
     keypoints: int = 32
     # tokens the instruction (or a VQA question) is pooled into, each a learned query over its Qwen3
-    # tokens. One is a single weighted mean: "Up to frame 10, for how many frames was the stove on?"
-    # must then carry the question's kind and its two digits in one vector
+    # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
+    # did not help on HeatStove and cost a quarter of the epochs (docs/vqa.md)
     text_tokens: int = 1
 
     def __post_init__(self):
