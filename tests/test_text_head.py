@@ -35,12 +35,13 @@ def memory_question_batch(B, F_, g, vocab, opposite_question=False):
     feats[:, 0, :, :, 0] += (label.float() * 2 - 1)[:, None, None] * 3.0
     V = 2
     wanted = torch.stack([label, 1 - label if opposite_question else label], dim=1)  # (B, V)
-    La = max(len(vocab.encode(a, 4)) for a in ANSWERS)
+    encoded = [torch.as_tensor(vocab.encode(a, 4)) for a in ANSWERS]
+    La = max(len(a) for a in encoded)
     ans = torch.zeros(B, V, La, dtype=torch.long)
     amask = torch.zeros(B, V, La, dtype=torch.bool)
     for b in range(B):
         for v in range(V):
-            a = torch.as_tensor(vocab.encode(ANSWERS[int(wanted[b, v])], 4))
+            a = encoded[int(wanted[b, v])]
             ans[b, v, :len(a)], amask[b, v, :len(a)] = a, True
     question = torch.full((B, V, 4), 7)
     if opposite_question:
