@@ -128,7 +128,8 @@ def _cmd_train(args) -> None:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                    ("batch_size", args.batch_size), ("seed", args.seed),
                                    ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule),
-                                   ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr))
+                                   ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr),
+                                   ("object_weight", args.object_weight))
                  if v is not None}
     policy_overrides = _parse_options(args.policy_option)
     if args.k is not None:
@@ -429,6 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--vqa-weight", type=float, help="lambda of L_IL + lambda * L_VQA (0: HALO w/o VQA)")
     t.add_argument("--vqa-schedule", choices=("cotrain", "pretrain"),
                    help="cotrain (mixed batches, default) or pretrain: VQA alone first, then imitation")
+    t.add_argument("--object-weight", type=float,
+                   help="weight of an auxiliary loss predicting the annotated objects' positions from the hand "
+                        "at every query (default 0: none)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=_cmd_train)
 

@@ -149,3 +149,41 @@ def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
     with pytest.raises(ValueError, match="another dataset"):
         train(TrainSpec(data=other, out=tmp_path / "run", progress=False, vqa=questions, policy_overrides=TINY,
                         train_overrides=FAST | {"epochs": 1}))
+
+
+def test_object_loss_targets_and_training(data, tmp_path):
+    """The auxiliary object loss: targets are the annotated objects' positions from the hand, the
+    run records the head's size, and the loss is what it says (zero for perfect predictions)."""
+    import numpy as np
+    import torch
+
+    from halo_policy.data.feature_cache import build_cache
+    from halo_policy.data.store import DatasetStore
+    from halo_policy.models import batch_keys as K
+    from halo_policy.models.vision import build_backbone
+    from halo_policy.train.dataset import OBJECT_SCALE, load_episodes, make_batch
+
+    episodes = load_episodes(data, build_cache(data, build_backbone("efficientnet_lite0"), progress=False), 8, 48,
+                             objects=True)
+    e = episodes[0]
+    with DatasetStore(data).open_episode(e.index) as ep:
+        positions, proprio, names = ep.read("object_positions"), ep.read("proprio"), list(ep.object_names)
+    f = 3
+    step = int(e.frame_steps[f])
+    expect = (positions[step] - proprio[step, :3]) / OBJECT_SCALE
+    assert np.allclose(e.objects[f].reshape(len(names), 3), expect, atol=1e-6)
+    batch = make_batch(episodes[:2], np.random.default_rng(0), 8, 8, 4)
+    assert batch[K.QUERY_OBJECTS].shape == (2, 4, 3 * len(names))
+
+    train(TrainSpec(data=data, out=tmp_path / "run", progress=False,
+                    train_overrides=FAST | {"epochs": 1, "object_weight": 1.0}, policy_overrides=TINY))
+    policy, config = ckpt.load_policy(tmp_path / "run")
+    assert json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())["policy"]["object_dim"] == 3 * len(names)
+    with torch.no_grad():
+        _, metrics = policy(batch, object_weight=1.0)
+        assert metrics["object_loss"] > 0
+        policy.object_head[-1].weight.zero_()  # a head that predicts the targets exactly: zero loss
+        policy.object_head[-1].bias.zero_()
+        zero = {**batch, K.QUERY_OBJECTS: torch.zeros_like(batch[K.QUERY_OBJECTS])}
+        assert policy(zero, object_weight=1.0)[1]["object_loss"] == 0.0
+        assert float(policy(batch, object_weight=1.0)[0]) > float(policy(batch)[0])

@@ -18,6 +18,7 @@ MEMORY_INPUT_NOW = "memory_input_now"  # closed loop: (B, C, M) the same for the
 FRAME_KEY = "frame_key"  # (B, F) bool: the frame is a keyframe (hand_designed memory, envs/keyframes.py)
 KEYFRAME = "keyframe"  # closed loop: (B,) bool, the current observation is a keyframe
 QUERY_ORACLE = "query_oracle"  # (B, Q, O) the privileged hidden variable at each query (oracle policy)
+QUERY_OBJECTS = "query_objects"  # (B, Q, O*3) annotated objects' positions from the hand (auxiliary loss)
 ORACLE = "oracle"  # closed loop: (B, O) the same at the current step
 ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since the previous query
 # VQA co-training (optional; present when the batch carries questions): V questions per episode

@@ -85,6 +85,10 @@ class PolicyConfig:
     # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
     # did not help on HeatStove and cost a quarter of the epochs (docs/vqa.md)
     text_tokens: int = 1
+    # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
+    # query's readout, this many numbers: the annotated objects' positions from the hand
+    # (train/dataset.py object_offsets). Training sets it from the data; the closed loop ignores it
+    object_dim: int = 0
 
     def __post_init__(self):
         if self.attention not in attention_names():
@@ -231,6 +235,8 @@ class HaloPolicy(nn.Module):
         for name, dim in (("action", c.action_dim), ("proprio", c.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
+        self.object_head = (nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, c.object_dim))
+                            if c.object_dim else None)
         self.text_head = None
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
@@ -340,8 +346,10 @@ class HaloPolicy(nn.Module):
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         return self.step_tokens(obs, question.view(B, V, *question.shape[1:]), batch[K.VQA_STEPS], blank)
 
-    def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
-        """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
+    def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0,
+                object_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+        """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions)
+        + object_weight * L_obj (the objects' positions from the hand, when the batch has them).
         Action queries and questions share one pass over the memory."""
         c = self.config
         entries, entry_valid = self._memory(batch)
@@ -362,6 +370,12 @@ class HaloPolicy(nn.Module):
         l1 = (F.l1_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * c.action_dim).clamp_min(1)
         loss = il_weight * l1
         metrics = {"l1": float(l1.detach())}
+        if object_weight and self.object_head is not None and K.QUERY_OBJECTS in batch:
+            # smooth l1 on positions in OBJECT_SCALE units: a dense signal of where things are, which
+            # 50 demonstrations' actions alone teach too weakly
+            obj = F.smooth_l1_loss(self.object_head(out[:, :Q, -1]), batch[K.QUERY_OBJECTS])
+            loss = loss + object_weight * obj
+            metrics["object_loss"] = float(obj.detach())
         if has_vqa:
             answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
             ce, acc = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)

@@ -39,6 +39,7 @@ class EpisodeArrays:
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
     memory_input: np.ndarray | None = None  # (F, C, M) models/memory_inputs.py (sam2act_pp, remember)
+    objects: np.ndarray | None = None  # (F, O*3) object_offsets at each frame (auxiliary object loss)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -52,9 +53,11 @@ class EpisodeArrays:
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
-                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images"):
+                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images",
+                  objects: bool = False):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
-    `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
+    `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events);
+    `objects` each frame's annotated object positions from the hand (`object_offsets`)."""
     store = DatasetStore(data_dir)
     out = []
     for i in store.existing_indices():
@@ -75,6 +78,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             oracle_feats = _oracle_features(path, ep, frame_steps) if oracle else None
             keys = _keyframes(path, ep, frame_steps) if keyframes else None
             vectors = _memory_input(path, ep, memory_input) if memory_input != "images" else None
+            offsets = object_offsets(path, ep.read("object_positions"), proprio, frame_steps) if objects else None
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -86,10 +90,25 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors))
+                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors, objects=offsets))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
+
+
+OBJECT_SCALE = 0.1  # metres: offsets on the table are a few tenths, so the targets are of order 1
+
+
+def object_offsets(path, positions, proprio, frame_steps) -> np.ndarray:
+    """(F, O*3): every annotated object's position minus the hand's (proprio[:3]) at each frame, in
+    units of OBJECT_SCALE, the auxiliary object loss's targets (models/policy.py)."""
+    if positions.shape[1] == 0:
+        raise ValueError(f"{path}: the episode has no object annotations (object_positions is empty), which "
+                         "the auxiliary object loss (--object-weight) predicts; train with --object-weight 0")
+    if not np.all(np.isfinite(positions)):
+        raise ValueError(f"{path}: object_positions holds NaN or infinite values")
+    rel = positions[frame_steps] - proprio[frame_steps, None, :3]
+    return (rel / OBJECT_SCALE).reshape(len(frame_steps), -1).astype(np.float32)
 
 
 def _oracle_features(path, ep, frame_steps) -> np.ndarray:
@@ -213,6 +232,11 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         for b, e in enumerate(episodes):
             oracle[b] = e.oracle[np.searchsorted(e.frame_steps, q_steps[b])]
         batch[K.QUERY_ORACLE] = torch.from_numpy(oracle)
+    if all(e.objects is not None for e in episodes):
+        objects = np.zeros((B, Q, episodes[0].objects.shape[1]), np.float32)
+        for b, e in enumerate(episodes):
+            objects[b] = e.objects[np.searchsorted(e.frame_steps, q_steps[b])]
+        batch[K.QUERY_OBJECTS] = torch.from_numpy(objects)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
         add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride)

@@ -51,6 +51,9 @@ class TrainConfig:
     vqa_questions: int = 8  # questions per episode in a batch, alongside its action queries
     vqa_schedule: str = "cotrain"  # or "pretrain": VQA alone for vqa_pretrain_epochs, then IL alone
     vqa_pretrain_epochs: int = 50
+    # auxiliary object loss: + object_weight * smooth-l1 of the annotated objects' positions from the
+    # hand, predicted from every action query (models/policy.py); 0: none
+    object_weight: float = 0.0
 
     def __post_init__(self):
         for name in ("lr", "batch_size", "epochs", "queries_per_episode"):
@@ -58,8 +61,9 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.vqa_schedule not in VQA_SCHEDULES:
             raise ValueError(f"TrainConfig.vqa_schedule must be one of {VQA_SCHEDULES}, got {self.vqa_schedule!r}")
-        if self.vqa_weight < 0:
-            raise ValueError(f"TrainConfig.vqa_weight must be >= 0, got {self.vqa_weight}")
+        for name in ("vqa_weight", "object_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
 
@@ -120,9 +124,9 @@ def loss_weights(cfg: TrainConfig, epoch: int) -> tuple[float, float]:
 
 
 def train_step(model, batch, optimizer, scheduler, grad_clip: float, il_weight: float = 1.0,
-               vqa_weight: float = 0.0) -> dict:
+               vqa_weight: float = 0.0, object_weight: float = 0.0) -> dict:
     model.train()
-    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight)
+    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight, object_weight=object_weight)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
@@ -189,13 +193,16 @@ def train(spec: TrainSpec) -> dict:
                  for k in range(cfg.augment_copies)]
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
-                             keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input)
+                             keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input,
+                             objects=cfg.object_weight > 0)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
                  "binary_actions": binary_action_dims(episodes)}
         if policy_cfg.memory_input != "images":
             found["memory_input_dim"] = int(episodes[0].memory_input.shape[2])
+        if cfg.object_weight > 0:
+            found["object_dim"] = int(episodes[0].objects.shape[1])
         policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
                                                          if k not in spec.policy_overrides})
     vocab = None
@@ -260,7 +267,8 @@ def train(spec: TrainSpec) -> dict:
                                cfg.queries_per_episode, cfg.proprio_noise, augment=True,
                                questions=cfg.vqa_questions if vocab is not None else 0)
             il_w, vqa_w = loss_weights(cfg, state["epoch"]) if vocab is not None else (1.0, 0.0)
-            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w)
+            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w,
+                                 cfg.object_weight)
             state["step"] += 1
             if writer:
                 for name, value in metrics.items():
