@@ -187,3 +187,12 @@ def test_object_loss_targets_and_training(data, tmp_path):
         zero = {**batch, K.QUERY_OBJECTS: torch.zeros_like(batch[K.QUERY_OBJECTS])}
         assert policy(zero, object_weight=1.0)[1]["object_loss"] == 0.0
         assert float(policy(batch, object_weight=1.0)[0]) > float(policy(batch)[0])
+
+
+def test_object_loss_without_annotations_is_refused():
+    import numpy as np
+
+    from halo_policy.train.dataset import object_offsets
+
+    with pytest.raises(ValueError, match=r"imported\.h5.*no object annotations.*--object-weight 0"):
+        object_offsets("imported.h5", np.zeros((10, 0, 3), np.float32), np.zeros((10, 8), np.float32), np.arange(10))

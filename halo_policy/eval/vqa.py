@@ -56,7 +56,8 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     c = policy.config
     vocab = AnswerVocabulary(i for i in policy.answer_ids.tolist()[1:])
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
-    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens)
+    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens,
+                             pixel_size=c.pixel_size if c.pixel_keypoints else 0)
     held_out = set(d["val_episodes"]) if own_data else {e.index for e in episodes}
     asked = load_vqa(vqa_file, data_dir).records
     records = [r for r in asked if r.episode in held_out]
@@ -82,7 +83,8 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
             batch = make_batch([e], rng, c.stride, c.horizon, 1)
             picks = [[(r.query_frame, np.asarray(encode_text(r.question, c.max_text_tokens) or [0]), np.zeros(1, np.int64))
                       for r in chunk]]
-            add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride)
+            add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride,
+                         None if e.pixels is None else [e.pixels])
             with torch.no_grad():
                 said = policy.answer(batch)[0]
             for r, tokens in zip(chunk, said.tolist()):

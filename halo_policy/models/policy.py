@@ -89,12 +89,18 @@ class PolicyConfig:
     # query's readout, this many numbers: the annotated objects' positions from the hand
     # (train/dataset.py object_offsets). Training sets it from the data; the closed loop ignores it
     object_dim: int = 0
+    # learned keypoints on the raw frames, downsampled to pixel_size (0: none): per camera a small
+    # conv net scores every pixel and a spatial softmax gives each keypoint's expected (x, y). The
+    # frozen tokens are 16 px apart; on ReturnToContainer the hand closed 3-5 cm off the block in y
+    # while the block filled a quarter of the wrist view. Needs the frames (PIXELS batch keys)
+    pixel_keypoints: int = 0
+    pixel_size: int = 32
 
     def __post_init__(self):
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
         for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",
-                     "text_tokens"):
+                     "text_tokens", "pixel_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
         if self.horizon < self.stride:
@@ -205,6 +211,42 @@ class SpatialKeypoints(nn.Module):
         return self.out[which](coords.flatten(-2))
 
 
+def downsample_frames(frames, size: int):
+    """uint8 frames (..., H, W, 3) -> (..., size, size, 3) by block means (H and W multiples of size):
+    the pixel keypoints' input, the same in training (train/dataset.py) and in closed loop."""
+    import numpy as np
+
+    frames = np.asarray(frames)
+    *lead, H, W, ch = frames.shape
+    if H % size or W % size:
+        raise ValueError(f"frames of {H}x{W} px cannot be downsampled to PolicyConfig.pixel_size={size}; "
+                         "choose a divisor of the image size")
+    blocks = frames.reshape(*lead, size, H // size, size, W // size, ch).astype(np.float32).mean(axis=(-4, -2))
+    return blocks.round().astype(np.uint8)
+
+
+class PixelKeypoints(nn.Module):
+    """Per camera: a two-layer conv net scores every pixel of the downsampled frame for `keypoints`
+    maps; each map's spatial softmax (a learned temperature) gives an expected (x, y) in [-1, 1],
+    projected to one embedding (added to the camera's)."""
+
+    def __init__(self, d: int, size: int, num_cameras: int, keypoints: int, hidden: int = 16):
+        super().__init__()
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (s*s, 2)
+        self.score = nn.ModuleList(nn.Sequential(nn.Conv2d(3, hidden, 3, padding=1), nn.GELU(),
+                                                 nn.Conv2d(hidden, keypoints, 1)) for _ in range(num_cameras))
+        self.log_temperature = nn.Parameter(torch.zeros(num_cameras, keypoints))
+        self.out = nn.ModuleList(nn.Linear(2 * keypoints, d) for _ in range(num_cameras))
+
+    def forward(self, pixels: torch.Tensor, which: int) -> torch.Tensor:
+        lead = pixels.shape[:-3]
+        x = pixels.reshape(-1, *pixels.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0 - 0.5  # (M, 3, s, s)
+        scores = self.score[which](x).flatten(2) * self.log_temperature[which].exp()[:, None]  # (M, K, s*s)
+        coords = scores.softmax(dim=-1) @ self.grid  # (M, K, 2)
+        return self.out[which](coords.flatten(1)).reshape(*lead, -1)
+
+
 class HaloPolicy(nn.Module):
     def __init__(self, config: PolicyConfig):
         super().__init__()
@@ -213,6 +255,7 @@ class HaloPolicy(nn.Module):
         self.pool = AttentionPool(c.feature_dim, d, c.n_heads, num_queries=C,
                                   n_tokens=c.n_tokens if c.token_positions else 0)
         self.keypoints = (SpatialKeypoints(c.feature_dim, d, c.n_tokens, C, c.keypoints) if c.keypoints else None)
+        self.pixel_keypoints = (PixelKeypoints(d, c.pixel_size, C, c.pixel_keypoints) if c.pixel_keypoints else None)
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
         self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens)
@@ -269,15 +312,25 @@ class HaloPolicy(nn.Module):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
         return emb if self.config.use_time else torch.zeros_like(emb)
 
-    def _camera(self, tokens, which):
-        """One camera's tokens (..., n, f) -> its embedding (..., d): pooled content plus keypoints."""
+    def _camera(self, tokens, which, pixels=None):
+        """One camera's tokens (..., n, f) (and frames (..., s, s, 3)) -> its embedding (..., d):
+        pooled content plus keypoints."""
         emb = self.pool(tokens, which)
-        return emb if self.keypoints is None else emb + self.keypoints(tokens, which)
+        if self.keypoints is not None:
+            emb = emb + self.keypoints(tokens, which)
+        if self.pixel_keypoints is not None:
+            emb = emb + self.pixel_keypoints(pixels, which)
+        return emb
 
-    def embed_observations(self, features, proprio, steps):
-        """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d)."""
+    def embed_observations(self, features, proprio, steps, pixels=None):
+        """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints the
+        downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d)."""
         C = self.config.num_cameras
-        cams = torch.stack([self._camera(features[..., i, :, :], i) for i in range(C)], dim=-2)
+        if self.pixel_keypoints is not None and pixels is None:
+            raise ValueError(f"policy {self.config.policy!r} has pixel keypoints and needs the frames "
+                             f"({K.PIXELS!r}, {K.QUERY_PIXELS!r} in training, {K.PIXELS!r} in closed loop)")
+        cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :])
+                            for i in range(C)], dim=-2)
         extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
         return cams + extra[..., None, :] + self.entry_type[:C]
 
@@ -320,7 +373,7 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
             emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
-            emb = self.embed_observations(feats, proprio, frame_steps)  # (B, F, C, d)
+            emb = self.embed_observations(feats, proprio, frame_steps, batch.get(K.PIXELS))  # (B, F, C, d)
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
@@ -342,7 +395,8 @@ class HaloPolicy(nn.Module):
         of the instruction."""
         B, V = batch[K.VQA_STEPS].shape
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
-        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
+        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS],
+                                      batch.get(K.VQA_PIXELS))
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         return self.step_tokens(obs, question.view(B, V, *question.shape[1:]), batch[K.VQA_STEPS], blank)
 
@@ -355,7 +409,8 @@ class HaloPolicy(nn.Module):
         entries, entry_valid = self._memory(batch)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, text_tokens, d)
         q_steps = batch[K.QUERY_STEPS]
-        q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
+        q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps,
+                                        batch.get(K.QUERY_PIXELS))  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]
@@ -456,7 +511,7 @@ class HaloPolicy(nn.Module):
         """(the action chunk (B, horizon, A) in env units, the observation embeddings (B, C, d)) of
         a query at `steps` on the memory as it stands."""
         c = self.config
-        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps)  # (B, C, d)
+        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps, obs.get(K.PIXELS))  # (B, C, d)
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean

@@ -40,6 +40,7 @@ class EpisodeArrays:
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
     memory_input: np.ndarray | None = None  # (F, C, M) models/memory_inputs.py (sam2act_pp, remember)
     objects: np.ndarray | None = None  # (F, O*3) object_offsets at each frame (auxiliary object loss)
+    pixels: np.ndarray | None = None  # (F, C, s, s, 3) uint8 downsampled frames (pixel keypoints)
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -54,10 +55,13 @@ class EpisodeArrays:
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
                   augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images",
-                  objects: bool = False):
+                  objects: bool = False, pixel_size: int = 0):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
     `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events);
-    `objects` each frame's annotated object positions from the hand (`object_offsets`)."""
+    `objects` each frame's annotated object positions from the hand (`object_offsets`);
+    `pixel_size` > 0 the frames downsampled to that size (the policy's pixel keypoints)."""
+    from halo_policy.models.policy import downsample_frames
+
     store = DatasetStore(data_dir)
     out = []
     for i in store.existing_indices():
@@ -79,6 +83,8 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             keys = _keyframes(path, ep, frame_steps) if keyframes else None
             vectors = _memory_input(path, ep, memory_input) if memory_input != "images" else None
             offsets = object_offsets(path, ep.read("object_positions"), proprio, frame_steps) if objects else None
+            pixels = (np.stack([downsample_frames(ep.read(f"frames/{cam}"), pixel_size) for cam in CAMERAS], axis=1)
+                      if pixel_size else None)
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -90,7 +96,8 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors, objects=offsets))
+                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors, objects=offsets,
+                                 pixels=pixels))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
@@ -186,7 +193,7 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     q_steps = np.zeros((B, Q), np.int64)
     targets = np.zeros((B, Q, horizon, A), np.float32)
     tmask = np.zeros((B, Q, horizon), bool)
-    sources, noisy_all = [], []
+    sources, noisy_all, pixel_sources = [], [], []
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
         noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
@@ -195,6 +202,8 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             source = ([e.features] + e.augmented)[rng.integers(len(e.augmented) + 1)]
         sources.append(source)
         noisy_all.append(noisy)
+        if e.pixels is not None:  # the frames themselves: augmented on the fly, as the cached copies were
+            pixel_sources.append(_photometric(e.pixels, rng) if augment else e.pixels)
         feats[b, :Fe] = source[e.memory_frames]
         proprio[b, :Fe] = noisy[e.memory_frames]
         padded = np.zeros((Fe * stride + horizon, A), np.float32)
@@ -217,6 +226,13 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
+    if len(pixel_sources) == B:
+        pix = np.zeros((B, Fm, *episodes[0].pixels.shape[1:]), np.uint8)
+        q_pix = np.zeros((B, Q, *episodes[0].pixels.shape[1:]), np.uint8)
+        for b, e in enumerate(episodes):
+            pix[b, :e.num_frames] = pixel_sources[b][e.memory_frames]
+            q_pix[b] = pixel_sources[b][np.searchsorted(e.frame_steps, q_steps[b])]
+        batch[K.PIXELS], batch[K.QUERY_PIXELS] = torch.from_numpy(pix), torch.from_numpy(q_pix)
     if all(e.memory_input is not None for e in episodes):
         vec = np.zeros((B, Fm, *episodes[0].memory_input.shape[1:]), np.float32)
         for b, e in enumerate(episodes):
@@ -239,13 +255,27 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         batch[K.QUERY_OBJECTS] = torch.from_numpy(objects)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
-        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride)
+        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride, pixel_sources if len(pixel_sources) == B else None)
     return batch
 
 
-def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int) -> None:
+def _photometric(pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One episode's frames (F, C, s, s, 3) under one random brightness shift and contrast factor per
+    camera (data/augment.py's ranges)."""
+    from halo_policy.data.augment import BRIGHTNESS, CONTRAST
+
+    x = pixels.astype(np.float32) / 255.0
+    C = x.shape[1]
+    shift = rng.uniform(-BRIGHTNESS, BRIGHTNESS, (1, C, 1, 1, 1))
+    factor = rng.uniform(*CONTRAST, (1, C, 1, 1, 1))
+    mean = x.mean(axis=(2, 3, 4), keepdims=True)
+    return (((x - mean) * factor + mean + shift).clip(0.0, 1.0) * 255.0).round().astype(np.uint8)
+
+
+def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, pixels=None) -> None:
     """Add the questions `picks[b]` ((frame, question ids, answer indices) each) of every episode,
-    at their frames, from the same feature source as the episode's memory."""
+    at their frames, from the same feature source (and `pixels[b]`, the frames, when the policy
+    reads them) as the episode's memory."""
     B, V = len(episodes), max(1, max(len(p) for p in picks))
     _, C, n, f = episodes[0].features.shape
     Lq = max([len(q) for p in picks for _, q, _ in p] or [1])
@@ -258,9 +288,12 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int) -
     answer = np.zeros((B, V, La), np.int64)
     amask = np.zeros((B, V, La), bool)
     qmask[..., 0] = True  # an absent question still needs one visible token
+    pix = None if pixels is None else np.zeros((B, V, *pixels[0].shape[1:]), np.uint8)
     for b, (e, pick) in enumerate(zip(episodes, picks)):
         for v, (frame, q, a) in enumerate(pick):
             feats[b, v] = sources[b][frame]
+            if pix is not None:
+                pix[b, v] = pixels[b][frame]
             proprio[b, v] = proprios[b][frame]
             steps[b, v] = e.frame_steps[frame]
             question[b, v, :len(q)], qmask[b, v, :len(q)] = q, True
@@ -269,3 +302,5 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int) -
               K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
               K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask)}
+    if pix is not None:
+        batch[K.VQA_PIXELS] = torch.from_numpy(pix)

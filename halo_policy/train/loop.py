@@ -194,7 +194,8 @@ def train(spec: TrainSpec) -> dict:
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
                              keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input,
-                             objects=cfg.object_weight > 0)
+                             objects=cfg.object_weight > 0,
+                             pixel_size=policy_cfg.pixel_size if policy_cfg.pixel_keypoints else 0)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
