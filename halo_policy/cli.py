@@ -223,6 +223,14 @@ def _cmd_drift(args) -> None:
     _show_and_save(result, Path(args.out) if args.out else Path(args.run) / "drift.json", format_drift, plot_drift)
 
 
+def _cmd_grasps(args) -> None:
+    from halo_policy.analysis.grasps import format_grasps, grasp_summary, load_eval, plot_grasps
+
+    summary = grasp_summary(load_eval(args.eval), args.object, source=args.eval)
+    _show_and_save(summary, Path(args.out) if args.out else Path(args.eval).with_name("grasps.json"),
+                   format_grasps, plot_grasps)
+
+
 def _cmd_probe(args) -> None:
     from halo_policy.analysis.probe import format_probe, plot_probe, probe
 
@@ -502,6 +510,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--perception-option", action="append", metavar="KEY=VALUE",
                    help="constructor option of the perception plug-in (repeatable)")
     q.set_defaults(fn=_cmd_vqa)
+
+    gr = sub.add_parser("grasps", help="where the hand closed the gripper, from a `halo eval` result")
+    gr.add_argument("eval", help="results JSON written by `halo eval`")
+    gr.add_argument("--object", required=True, help="the annotated object the closes should pick up, e.g. block")
+    gr.add_argument("--out", default=None, help="results JSON (default: grasps.json beside EVAL; the plot beside it)")
+    gr.set_defaults(fn=_cmd_grasps)
 
     dr = sub.add_parser("drift", help="JS divergence of a policy's actions from the expert's, same initial states")
     dr.add_argument("--run", required=True)

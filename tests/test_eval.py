@@ -144,7 +144,7 @@ def stand_in_run(tmp_path, monkeypatch):
 
 # --- closed loop -------------------------------------------------------------------------------
 EPISODE_FIELDS = {"seed", "success", "decision_correct", "failed", "steps", "queries", "wall_s", "latencies_ms",
-                  "encode_ms", "infer_ms", "action_digest"}
+                  "encode_ms", "infer_ms", "action_digest", "closes"}
 
 
 @pytest.fixture(scope="module")
@@ -337,3 +337,42 @@ def test_weights_choice_names_the_files(stand_in_run):
     (stand_in_run / LAST).unlink()  # a run killed before its first epoch ended has no last weights
     with pytest.raises(Exception, match="last.safetensors"):
         runner.evaluate(stand_in_run, episodes=1, progress=False)
+
+
+def test_gripper_closes_of_the_expert_and_their_summary(tmp_path):
+    """The expert's grasps, recorded as the closed loop records a policy's: each close of the
+    gripper with every object's offset from the hand and what rose after it. The expert closes
+    centred on the block (within the NEAR margin) and picks it up; the summary says so."""
+    from halo_policy.analysis.grasps import format_grasps, grasp_summary, plot_grasps
+    from halo_policy.envs.registry import make_env
+    from halo_policy.eval.runner import GripperCloses
+
+    env = make_env("ReturnToContainer-v0", "quick", render_every=1000)
+    try:
+        env.reset(seed=3)
+        expert = env.task.make_expert(np.random.default_rng([3, 1]))
+        closes = GripperCloses()
+        for step in range(400):
+            action = expert.act()
+            closes.observe(env, step, action)
+            _, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        closes.finish(env)
+    finally:
+        env.close()
+    assert info["success"]
+    picks = [c for c in closes.records if "block" in (c["lifted"] or [])]
+    assert len(picks) == 2  # from its plate, then from the sink
+    for c in picks:
+        dx, dy, dz = c["offsets"]["block"]
+        assert abs(dx) < 0.01 and abs(dy) < 0.01 and 0.04 < -dz < 0.08
+    result = {"task": "ReturnToContainer-v0", "episodes": [{"seed": 3, "success": True, "closes": closes.records}]}
+    summary = grasp_summary(result, "block")
+    assert summary["groups"]["picked"]["closes"] == 2 and summary["groups"]["picked"]["centred"] == 1.0
+    assert "picked" in format_grasps(summary)
+    assert plot_grasps(summary, tmp_path / "grasps.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="'lid' is not annotated.*'block'"):
+        grasp_summary(result, "lid")
+    with pytest.raises(ValueError, match="no gripper closes"):
+        grasp_summary({"episodes": [{"seed": 0, "success": False, "closes": []}]}, "block")

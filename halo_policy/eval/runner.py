@@ -238,11 +238,51 @@ class ClosedLoopAgent:
         return out
 
 
+class GripperCloses:
+    """Every time the executed gripper command (the action's last dim) turns from open to closed:
+    the step, the hand's position and each annotated object's offset from it (metres), and which
+    objects rose by LIFT metres within the WINDOW steps after (what the close picked up).
+    `halo grasps` reads them (analysis/grasps.py)."""
+
+    WINDOW, LIFT = 15, 0.03
+
+    def __init__(self):
+        self.records: list[dict[str, Any]] = []
+        self._open = True
+        self._pending: list[tuple[dict, np.ndarray]] = []  # (record, object positions at the close)
+
+    def observe(self, env, step: int, action) -> None:
+        """Before `action` is executed at `step`."""
+        self._settle(env, step)
+        closing = float(action[-1]) > 0
+        if closing and self._open:
+            hand, objects = env.hand_pos(), env.object_positions()
+            record = {"step": int(step), "hand": np.round(hand, 4).tolist(),
+                      "offsets": {n: np.round(p - hand, 4).tolist() for n, p in zip(env.object_names, objects)},
+                      "lifted": None}
+            self.records.append(record)
+            self._pending.append((record, objects.copy()))
+        self._open = not closing
+
+    def finish(self, env) -> None:
+        self._settle(env, None)
+
+    def _settle(self, env, step: int | None) -> None:
+        keep = []
+        for record, before in self._pending:
+            if step is None or step >= record["step"] + self.WINDOW:
+                rose = env.object_positions()[:, 2] - before[:, 2] > self.LIFT
+                record["lifted"] = [n for n, r in zip(env.object_names, rose) if r]
+            else:
+                keep.append((record, before))
+        self._pending = keep
+
+
 def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = False,
                 keep_actions: bool = False) -> dict[str, Any]:
     """One closed-loop episode. The result has seed, success, decision_correct, failed, failure, steps,
     queries, wall_s, latencies_ms (encode + infer per query), encode_ms, infer_ms, action_digest
-    (sha256 of the executed actions); plus `actions` (T, A) with keep_actions and `frames`
+    (sha256 of the executed actions), closes (`GripperCloses.records`); plus `actions` (T, A) with keep_actions and `frames`
     {camera: (F, H, W, 3)} at the queries with record_frames."""
     stride, replan = agent.stride, agent.replan
     t_start = time.perf_counter()
@@ -253,6 +293,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     frames: dict[str, list[np.ndarray]] = {cam: [] for cam in CAMERAS}
     encode_ms, infer_ms = [], []
     step, done = 0, False
+    closes = GripperCloses()
     keyframe = None
     if agent.uses_memory_input:
         from halo_policy.models.memory_inputs import memory_vectors
@@ -280,12 +321,14 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         encode_ms.append(enc)
         infer_ms.append(inf)
         for action in chunk:
+            closes.observe(env, step, action)
             obs, _, terminated, truncated, info = env.step(action)
             executed.append(action)
             step += 1
             if terminated or truncated:
                 done = True
                 break
+    closes.finish(env)
     actions = np.stack(executed).astype(np.float32)
     result = {
         "seed": int(seed),
@@ -300,6 +343,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
         "encode_ms": float(np.mean(encode_ms)),
         "infer_ms": float(np.mean(infer_ms)),
         "action_digest": hashlib.sha256(actions.tobytes()).hexdigest()[:16],
+        "closes": closes.records,
     }
     assert result["queries"] == math.ceil(step / replan)
     if keep_actions:
