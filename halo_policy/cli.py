@@ -25,7 +25,7 @@ def _cmd_collect(args) -> dict:
 
     spec = CollectionSpec(task=args.task, preset=args.preset, episodes=args.episodes, out=Path(args.out),
                           seed=args.seed, workers=args.workers, video=args.video, image_size=args.image_size,
-                          frame_every=args.frame_every, spurious=args.spurious)
+                          frame_every=args.frame_every, spurious=args.spurious, corrections=args.corrections)
     summary = collect(spec, progress=not args.no_progress)
     print(f"{args.task}: {summary['episodes']} episodes in {args.out} "
           f"({summary['collected_now']} collected now, {summary['resumed_from']} already there)")
@@ -366,6 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "P (0.9 when given alone; docs/conditions.md)")
     c.add_argument("--frame-every", type=int, default=8,
                    help="keep frames every N steps (8, the memory stride; 1 also trains queries between strides)")
+    c.add_argument("--corrections", type=float, default=0.0, metavar="METRES",
+                   help="every grasp first heads for a point up to this far off the object, then corrects (0: none)")
     c.add_argument("--video", action="store_true", help="also write an MP4 of both cameras per episode")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(fn=_cmd_collect)

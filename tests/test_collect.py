@@ -143,3 +143,36 @@ def test_spurious_split_is_measured_and_kept_apart(tmp_path, capsys):
     assert spurious_agreement_rate(tmp_path / "clean") < 1.0  # delays drawn from the whole range
     assert main(["collect", "--task", "HeatStove-v0", "--episodes", "3", "--out", str(out)]) == 2
     assert "spurious" in capsys.readouterr().err
+
+
+def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
+    """--corrections: each grasp first heads for a point off the block, then over it. The waypoints
+    of the clean demonstration of the same seed all lie over the block; the corrected one has one
+    off it per grasp (the state it teaches recovering from), and it still succeeds."""
+    import numpy as np
+
+    from halo_policy.envs.experts import ScriptedExpert
+    from halo_policy.envs.rollout import record_expert_episode
+
+    original, targets = ScriptedExpert.move_to, []
+
+    def logged(self, target, *args, **kwargs):
+        targets.append((np.asarray(target, float).copy(), self.env.body_pos("block").copy()))
+        return original(self, target, *args, **kwargs)
+
+    monkeypatch.setattr(ScriptedExpert, "move_to", logged)
+
+    def misses():  # waypoints below the carrying height that are off the block in x or y
+        off = [np.abs(t[:2] - b[:2]).max() for t, b in targets if t[2] > 0.142 and t[2] < 0.16]
+        targets.clear()
+        return [o for o in off if o > 0.001]
+
+    clean = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8)
+    clean_misses = misses()
+    corrected = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8, corrections=0.04)
+    corrected_misses = misses()
+    assert clean.success and corrected.success
+    assert clean_misses == [] and len(corrected_misses) == 2 and max(corrected_misses) <= 0.04
+    assert corrected.meta["corrections"] == 0.04 and "corrections" not in clean.meta
+    with pytest.raises(ValueError, match="--corrections must be in"):
+        CollectionSpec("ReturnToContainer-v0", "quick", episodes=1, out="x", corrections=0.5)

@@ -80,12 +80,13 @@ def plot_grasps(summary: dict[str, Any], path) -> Path:
 
     plt = pyplot()
     fig, (top, side) = plt.subplots(1, 2, figsize=(8, 3.6))
+    bins = np.histogram_bin_edges([100 * r["height"] for r in summary["rows"]], bins=20)  # shared by both groups
     for picked, colour, label in ((True, "tab:green", "picked up"), (False, "tab:red", "missed")):
         sel = [r for r in summary["rows"] if r["picked"] == picked]
         if not sel:
             continue
         top.scatter([100 * r["dx"] for r in sel], [100 * r["dy"] for r in sel], s=14, c=colour, alpha=0.7, label=label)
-        side.hist([100 * r["height"] for r in sel], bins=20, color=colour, alpha=0.6, label=label)
+        side.hist([100 * r["height"] for r in sel], bins=bins, color=colour, alpha=0.6, label=label)
     top.axhline(0, color="grey", lw=0.5)
     top.axvline(0, color="grey", lw=0.5)
     top.set_xlabel(f"{summary['object']} - hand, x (cm)")

@@ -36,6 +36,7 @@ class CollectionSpec:
     image_size: int = 64
     frame_every: int = FRAME_EVERY
     spurious: float = 0.0  # > 0: the training split with a spurious cue (docs/conditions.md)
+    corrections: float = 0.0  # > 0: every grasp first misses by up to this many metres, then corrects (experts.py)
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config
@@ -49,11 +50,13 @@ class CollectionSpec:
             raise ValueError(f"--image-size must be 64 or 96, got {self.image_size}")
         if self.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if not 0 <= self.corrections <= 0.1:
+            raise ValueError(f"--corrections must be in [0, 0.1] metres, got {self.corrections}")
 
     def identity(self) -> dict[str, Any]:
         """What a directory must agree on to be resumed or extended."""
         return {"task": self.task, "preset": self.preset, "seed": self.seed, "image_size": self.image_size,
-                "frame_every": self.frame_every, "spurious": self.spurious}
+                "frame_every": self.frame_every, "spurious": self.spurious, "corrections": self.corrections}
 
     def env_options(self) -> dict[str, Any]:
         return {"spurious": self.spurious} if self.spurious else {}
@@ -76,7 +79,8 @@ def _record_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     from halo_policy.envs.rollout import record_expert_episode
 
     env = _env(spec.task, spec.preset, spec.image_size, spec.frame_every, spec.env_options())
-    ep = record_expert_episode(spec.task, spec.seed + index, spec.preset, frame_every=spec.frame_every, env=env)
+    ep = record_expert_episode(spec.task, spec.seed + index, spec.preset, frame_every=spec.frame_every, env=env,
+                               corrections=spec.corrections)
     store = DatasetStore(spec.out)
     path = store.write_episode(index, ep)
     if spec.video:

@@ -46,6 +46,7 @@ class ScriptedExpert:
         # the expert's belief about the hidden variable: the truth (perfect memory) or a guess
         self.belief = self.task.guess_hidden(rng) if reactive else dict(self.task.hidden)
         self.grip = OPEN
+        self.miss, self._miss_rng = 0.0, None  # add_corrections
         self.decision_step: int | None = None
         self._plan = self.script()
         self.done = False
@@ -59,6 +60,13 @@ class ScriptedExpert:
         except StopIteration:
             self.done = True
             return np.array([0, 0, 0, self.grip], np.float32)
+
+    def add_corrections(self, miss: float, rng: np.random.Generator) -> None:
+        """Corrective demonstrations: every grasp first descends towards a point up to `miss` metres
+        off the object in x and y (drawn from `rng`), then moves over the object and goes on. Clean
+        demonstrations always arrive centred, so a policy never sees how to recover from a hand
+        that is off; these show it, with the action that corrects it."""
+        self.miss, self._miss_rng = float(miss), rng
 
     def mark_decision(self) -> None:
         """Called by scripts at the step where the remembered information decides the action."""
@@ -100,6 +108,9 @@ class ScriptedExpert:
         z = max(z + sc.GRASP_Z_ABOVE, sc.PALM_MIN_Z)  # the palm height to close at
         yield from self.set_grip(OPEN, 2)
         yield from self.move_to((x, y, lift_z), tol=0.01)
+        if self.miss:  # high enough (fingertips ~3 cm over the object's top) to slide across it
+            ex, ey = self._miss_rng.uniform(-1, 1, 2) * self.miss
+            yield from self.move_to((x + ex, y + ey, z + 0.07), tol=0.006, jitter=False)
         yield from self.move_to((x, y, z + 0.04), tol=0.006, jitter=False)
         yield from self.move_to((x, y, z), tol=0.005, jitter=False, speed=0.5, max_steps=30)
         yield from self.set_grip(CLOSED, 6)

@@ -13,23 +13,27 @@ MEMORY_STRIDE = 8  # a memory entry every 8 control steps (paper, Implementation
 
 def record_expert_episode(env_id: str, seed: int, preset: str = "quick", reactive: bool = False,
                           image_size: int = 64, frame_every: int = MEMORY_STRIDE, env=None,
-                          **overrides) -> Episode:
+                          corrections: float = 0.0, **overrides) -> Episode:
     """One expert demonstration. Frames and their annotations are kept every `frame_every` steps
-    (step 0 included); proprioception, actions, object positions and the gripper every step."""
+    (step 0 included); proprioception, actions, object positions and the gripper every step.
+    `corrections` > 0: every grasp first heads for a point up to that many metres off the object
+    and then corrects (`ScriptedExpert.grasp`)."""
     own_env = env is None
     if own_env:
         env = make_env(env_id, preset, image_size=image_size, render_every=frame_every, **overrides)
     try:
-        return _record(env, env_id, seed, preset, reactive, frame_every)
+        return _record(env, env_id, seed, preset, reactive, frame_every, corrections)
     finally:
         if own_env:
             env.close()
 
 
-def _record(env, env_id, seed, preset, reactive, frame_every) -> Episode:
+def _record(env, env_id, seed, preset, reactive, frame_every, corrections=0.0) -> Episode:
     obs, info = env.reset(seed=seed)
     # the expert's own randomness is derived from the seed but separate from the scene's
     expert = env.task.make_expert(np.random.default_rng([seed, 1]), reactive=reactive)
+    if corrections:  # its own stream: the rest of the demonstration draws what it drew without
+        expert.add_corrections(corrections, np.random.default_rng([seed, 2]))
     frames = {cam: [] for cam in CAMERAS}
     frame_steps, boxes, pixels, cue = [], [], [], []
     proprio, actions, positions, gripper = [], [], [], []
@@ -76,7 +80,8 @@ def _record(env, env_id, seed, preset, reactive, frame_every) -> Episode:
         decision_step=int(expert.decision_step if expert.decision_step is not None else -1),
         reactive=reactive,
         meta={"decision_cue_visible": decision_cue, "decision_correct": task.decision_correct(), "failed": bool(task.failed),
-              "frame_every": frame_every, "image_size": env.image_size, "belief": expert.belief},
+              "frame_every": frame_every, "image_size": env.image_size, "belief": expert.belief}
+        | ({"corrections": corrections} if corrections else {}),
     )
 
 
