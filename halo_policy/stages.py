@@ -97,13 +97,16 @@ def eval_file(condition: str) -> str:
 
 
 def parse_options(items, what: str) -> dict[str, Any]:
-    """`KEY=VALUE` strings -> dict; values parsed as JSON where they can be (numbers, booleans).
-    `what` names the option in the error."""
+    """`KEY=VALUE` strings -> dict; values parsed as JSON where they can be (numbers, booleans;
+    Python's True and False too, which JSON spells in lower case). `what` names the option in the error."""
     out: dict[str, Any] = {}
     for item in items or []:
         key, eq, value = item.partition("=")
         if not eq or not key:
             raise ValueError(f"{what} expects KEY=VALUE, got {item!r}")
+        if value in ("True", "False"):  # else the string "False", which is truthy
+            out[key] = value == "True"
+            continue
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:

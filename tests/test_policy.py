@@ -389,3 +389,15 @@ def test_pixel_keypoints_find_a_bright_square_and_need_the_frames():
     policy = HaloPolicy(tiny_config(pixel_keypoints=2, pixel_size=8)).eval()
     with pytest.raises(ValueError, match="pixel keypoints and needs the frames"):
         policy(random_episode_batch())
+
+
+def test_switches_given_as_text_are_parsed_or_refused():
+    """`--policy-option use_velocity=False` once reached the config as the string "False", which is
+    truthy, and trained with the velocity on; now it parses to False, and a string is refused."""
+    from halo_policy.stages import parse_options
+
+    assert parse_options(["use_velocity=False", "keypoints=0", "attention=full"], "--policy-option") == \
+        {"use_velocity": False, "keypoints": 0, "attention": "full"}
+    assert tiny_config(**parse_options(["use_velocity=False"], "x")).use_velocity is False
+    with pytest.raises(ValueError, match="use_velocity must be true or false, got 'False'"):
+        tiny_config(use_velocity="False")

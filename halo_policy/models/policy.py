@@ -13,7 +13,7 @@ cache in training and from the live backbone in closed loop; the learned pooling
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -97,6 +97,9 @@ class PolicyConfig:
     pixel_size: int = 32
 
     def __post_init__(self):
+        for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
+            if isinstance(f.default, bool) and not isinstance(getattr(self, f.name), bool):
+                raise ValueError(f"PolicyConfig.{f.name} must be true or false, got {getattr(self, f.name)!r}")
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
         for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",
