@@ -196,3 +196,30 @@ def test_object_loss_without_annotations_is_refused():
 
     with pytest.raises(ValueError, match=r"imported\.h5.*no object annotations.*--object-weight 0"):
         object_offsets("imported.h5", np.zeros((10, 0, 3), np.float32), np.zeros((10, 8), np.float32), np.arange(10))
+
+
+def test_pixel_keypoints_train_and_run_in_closed_loop(data, tmp_path):
+    """A policy with pixel keypoints trains on the dataset's own frames (downsampled, augmented per
+    episode) and runs in closed loop on the env's."""
+    import numpy as np
+    import torch
+
+    from halo_policy.data.feature_cache import build_cache
+    from halo_policy.eval.runner import evaluate
+    from halo_policy.models import batch_keys as K
+    from halo_policy.models.vision import build_backbone
+    from halo_policy.train.dataset import load_episodes, make_batch
+
+    train(TrainSpec(data=data, out=tmp_path / "run", progress=False, train_overrides=FAST | {"epochs": 1},
+                    policy_overrides=TINY | {"pixel_keypoints": 2, "pixel_size": 16}))
+    policy, config = ckpt.load_policy(tmp_path / "run")
+    assert config["policy"]["pixel_keypoints"] == 2 and policy.pixel_keypoints is not None
+    result = evaluate(tmp_path / "run", episodes=1, progress=False, max_steps=16)
+    assert result["num_episodes"] == 1 and result["episodes"][0]["steps"] == 16
+
+    eps = load_episodes(data, build_cache(data, build_backbone("efficientnet_lite0"), progress=False), 8, 48,
+                        pixel_size=16)
+    plain = make_batch(eps[:2], np.random.default_rng(0), 8, 8, 4)
+    assert plain[K.PIXELS].shape[2:] == (2, 16, 16, 3) and plain[K.QUERY_PIXELS].dtype == torch.uint8
+    shaken = make_batch(eps[:2], np.random.default_rng(0), 8, 8, 4, augment=True)
+    assert not torch.equal(plain[K.PIXELS], shaken[K.PIXELS])  # a brightness and contrast per episode

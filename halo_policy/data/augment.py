@@ -14,6 +14,14 @@ BRIGHTNESS = 0.1  # shift on [0, 1] intensities
 CONTRAST = (0.8, 1.2)  # factor around each image's mean
 
 
+def photometric(images, shift, factor, axes) -> np.ndarray:
+    """uint8 images with a brightness `shift` and a contrast `factor` around their mean over `axes`
+    (both broadcast against the images)."""
+    x = np.asarray(images, dtype=np.float32) / 255.0
+    mean = x.mean(axis=axes, keepdims=True)
+    return (((x - mean) * factor + mean + shift).clip(0.0, 1.0) * 255.0).round().astype(np.uint8)
+
+
 class AugmentedBackbone:
     """A frozen backbone seen through a seeded photometric augmentation (one cache per `copy`)."""
 
@@ -29,12 +37,10 @@ class AugmentedBackbone:
         return self.backbone.num_tokens(image_size)
 
     def augment(self, images) -> np.ndarray:
-        x = np.asarray(images, dtype=np.float32) / 255.0
-        n = x.shape[0]
+        n = len(images)
         shift = self.rng.uniform(-BRIGHTNESS, BRIGHTNESS, (n, 1, 1, 1))
         factor = self.rng.uniform(*CONTRAST, (n, 1, 1, 1))
-        mean = x.mean(axis=(1, 2, 3), keepdims=True)
-        return (((x - mean) * factor + mean + shift).clip(0.0, 1.0) * 255.0).round().astype(np.uint8)
+        return photometric(images, shift, factor, axes=(1, 2, 3))
 
     def encode(self, images):
         return self.backbone.encode(self.augment(images))

@@ -262,14 +262,12 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
 def _photometric(pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One episode's frames (F, C, s, s, 3) under one random brightness shift and contrast factor per
     camera (data/augment.py's ranges)."""
-    from halo_policy.data.augment import BRIGHTNESS, CONTRAST
+    from halo_policy.data.augment import BRIGHTNESS, CONTRAST, photometric
 
-    x = pixels.astype(np.float32) / 255.0
-    C = x.shape[1]
+    C = pixels.shape[1]
     shift = rng.uniform(-BRIGHTNESS, BRIGHTNESS, (1, C, 1, 1, 1))
     factor = rng.uniform(*CONTRAST, (1, C, 1, 1, 1))
-    mean = x.mean(axis=(2, 3, 4), keepdims=True)
-    return (((x - mean) * factor + mean + shift).clip(0.0, 1.0) * 255.0).round().astype(np.uint8)
+    return photometric(pixels, shift, factor, axes=(2, 3, 4))
 
 
 def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, pixels=None) -> None:
