@@ -32,6 +32,7 @@ import torch
 from halo_policy.envs.base import CAMERAS
 from halo_policy.eval.metrics import summarize
 from halo_policy.models import batch_keys as K
+from halo_policy.models.policy import downsample_frames
 from halo_policy.workers import process_pool
 
 DEFAULT_SEED = 1_000_000
@@ -206,8 +207,6 @@ class ClosedLoopAgent:
             torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
         }
         if self.policy.config.pixel_keypoints:
-            from halo_policy.models.policy import downsample_frames
-
             pixels = downsample_frames(images, self.policy.config.pixel_size)
             batch[K.PIXELS] = torch.as_tensor(pixels, device=self.device)[None]
         if "oracle" in obs:

@@ -193,7 +193,8 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     q_steps = np.zeros((B, Q), np.int64)
     targets = np.zeros((B, Q, horizon, A), np.float32)
     tmask = np.zeros((B, Q, horizon), bool)
-    sources, noisy_all, pixel_sources = [], [], []
+    sources, noisy_all, pixel_sources, query_frames = [], [], [], []
+    with_pixels = all(e.pixels is not None for e in episodes)
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
         noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
@@ -202,7 +203,7 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             source = ([e.features] + e.augmented)[rng.integers(len(e.augmented) + 1)]
         sources.append(source)
         noisy_all.append(noisy)
-        if e.pixels is not None:  # the frames themselves: augmented on the fly, as the cached copies were
+        if with_pixels:  # the frames themselves: augmented on the fly, as the cached copies were
             pixel_sources.append(_photometric(e.pixels, rng) if augment else e.pixels)
         feats[b, :Fe] = source[e.memory_frames]
         proprio[b, :Fe] = noisy[e.memory_frames]
@@ -214,6 +215,7 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         text_mask[b, : len(e.text)] = True
         candidates = e.memory_frames if strided_queries else np.arange(len(e.frame_steps))
         pick = np.sort(rng.choice(candidates, size=Q, replace=len(candidates) < Q))
+        query_frames.append(pick)
         q_feats[b] = source[pick]
         q_proprio[b] = noisy[pick]
         q_steps[b] = e.frame_steps[pick]
@@ -226,12 +228,12 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
-    if len(pixel_sources) == B:
+    if with_pixels:
         pix = np.zeros((B, Fm, *episodes[0].pixels.shape[1:]), np.uint8)
         q_pix = np.zeros((B, Q, *episodes[0].pixels.shape[1:]), np.uint8)
         for b, e in enumerate(episodes):
             pix[b, :e.num_frames] = pixel_sources[b][e.memory_frames]
-            q_pix[b] = pixel_sources[b][np.searchsorted(e.frame_steps, q_steps[b])]
+            q_pix[b] = pixel_sources[b][query_frames[b]]
         batch[K.PIXELS], batch[K.QUERY_PIXELS] = torch.from_numpy(pix), torch.from_numpy(q_pix)
     if all(e.memory_input is not None for e in episodes):
         vec = np.zeros((B, Fm, *episodes[0].memory_input.shape[1:]), np.float32)
@@ -246,16 +248,16 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     if all(e.oracle is not None for e in episodes):
         oracle = np.zeros((B, Q, episodes[0].oracle.shape[1]), np.float32)
         for b, e in enumerate(episodes):
-            oracle[b] = e.oracle[np.searchsorted(e.frame_steps, q_steps[b])]
+            oracle[b] = e.oracle[query_frames[b]]
         batch[K.QUERY_ORACLE] = torch.from_numpy(oracle)
     if all(e.objects is not None for e in episodes):
         objects = np.zeros((B, Q, episodes[0].objects.shape[1]), np.float32)
         for b, e in enumerate(episodes):
-            objects[b] = e.objects[np.searchsorted(e.frame_steps, q_steps[b])]
+            objects[b] = e.objects[query_frames[b]]
         batch[K.QUERY_OBJECTS] = torch.from_numpy(objects)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
-        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride, pixel_sources if len(pixel_sources) == B else None)
+        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride, pixel_sources if with_pixels else None)
     return batch
 
 
