@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--frame-every", type=int, default=8,
                    help="keep frames every N steps (8, the memory stride; 1 also trains queries between strides)")
     c.add_argument("--corrections", type=float, default=0.0, metavar="METRES",
-                   help="every grasp first heads for a point up to this far off the object, then corrects (0: none)")
+                   help="every grasp and release first heads for a point up to this far off its target, "
+                        "then corrects (0: none)")
     c.add_argument("--video", action="store_true", help="also write an MP4 of both cameras per episode")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(fn=_cmd_collect)

@@ -146,33 +146,39 @@ def test_spurious_split_is_measured_and_kept_apart(tmp_path, capsys):
 
 
 def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
-    """--corrections: each grasp first heads for a point off the block, then over it. The waypoints
-    of the clean demonstration of the same seed all lie over the block; the corrected one has one
-    off it per grasp (the state it teaches recovering from), and it still succeeds."""
+    """--corrections: each grasp first heads for a point off the block, then over it, and each
+    release for a point off its target, then over it. The waypoints of the clean demonstration of
+    the same seed are all centred; the corrected one has one off per grasp and per release (the
+    states it teaches recovering from), and it still succeeds."""
     import numpy as np
 
-    from halo_policy.envs.experts import ScriptedExpert
+    from halo_policy.envs.experts import CLOSED, ScriptedExpert
     from halo_policy.envs.rollout import record_expert_episode
 
     original, targets = ScriptedExpert.move_to, []
 
     def logged(self, target, *args, **kwargs):
-        targets.append((np.asarray(target, float).copy(), self.env.body_pos("block").copy()))
+        targets.append((np.asarray(target, float).copy(), self.env.body_pos("block").copy(), self.grip))
         return original(self, target, *args, **kwargs)
 
     monkeypatch.setattr(ScriptedExpert, "move_to", logged)
 
-    def misses():  # waypoints below the carrying height that are off the block in x or y
-        off = [np.abs(t[:2] - b[:2]).max() for t, b in targets if t[2] > 0.142 and t[2] < 0.16]
+    def misses():  # (grasps: open-hand waypoints below carrying height off the block in x or y,
+        # releases: holding waypoints off the next, lower one: the target they re-centre on)
+        grasp = [np.abs(t[:2] - b[:2]).max() for t, b, g in targets if g != CLOSED and 0.142 < t[2] < 0.16]
+        release = [np.abs(t[:2] - nxt[:2]).max() for (t, _, g), (nxt, _, _) in zip(targets, targets[1:])
+                   if g == CLOSED and nxt[2] < t[2]]
         targets.clear()
-        return [o for o in off if o > 0.001]
+        return [o for o in grasp if o > 0.001], [o for o in release if o > 0.001]
 
     clean = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8)
-    clean_misses = misses()
+    clean_grasp, clean_release = misses()
     corrected = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8, corrections=0.04)
-    corrected_misses = misses()
+    corrected_grasp, corrected_release = misses()
     assert clean.success and corrected.success
-    assert clean_misses == [] and len(corrected_misses) == 2 and max(corrected_misses) <= 0.04
+    assert clean_grasp == [] and len(corrected_grasp) == 2 and max(corrected_grasp) <= 0.04
+    # the drop in the sink and the one on the plate
+    assert clean_release == [] and len(corrected_release) == 2 and max(corrected_release) <= 0.04
     assert corrected.meta["corrections"] == 0.04 and "corrections" not in clean.meta
     with pytest.raises(ValueError, match="--corrections must be in"):
         CollectionSpec("ReturnToContainer-v0", "quick", episodes=1, out="x", corrections=0.5)

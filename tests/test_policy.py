@@ -56,6 +56,7 @@ def parallel_readouts(policy, batch):
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
+    ("topk", dict(memory_proprio=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
     ("topk", dict(text_tokens=3)),
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
@@ -128,6 +129,17 @@ def test_switched_off_inputs_have_no_effect():
         torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, other))
         other[K.PROPRIO][..., 0] += 1.0  # hand position still counts
         assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, other))
+
+
+def test_memory_without_proprio_ignores_past_hand_states_but_not_the_current_one():
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(memory_proprio=False)).eval()
+    batch = random_episode_batch()
+    past = {**batch, K.PROPRIO: batch[K.PROPRIO] + 3.0}  # the entries' hand states; queries keep theirs
+    with torch.no_grad():
+        torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, past))
+        now = {**batch, K.QUERY_PROPRIO: batch[K.QUERY_PROPRIO] + 3.0}
+        assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, now))
 
 
 def test_memory_changes_the_prediction_and_no_memory_ignores_it():

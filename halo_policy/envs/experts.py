@@ -62,10 +62,12 @@ class ScriptedExpert:
             return np.array([0, 0, 0, self.grip], np.float32)
 
     def add_corrections(self, miss: float, rng: np.random.Generator) -> None:
-        """Corrective demonstrations: every grasp first descends towards a point up to `miss` metres
-        off the object in x and y (drawn from `rng`), then moves over the object and goes on. Clean
-        demonstrations always arrive centred, so a policy never sees how to recover from a hand
-        that is off; these show it, with the action that corrects it."""
+        """Corrective demonstrations: every grasp and every release first descends towards a point
+        up to `miss` metres off its target in x and y (drawn from `rng`), then moves over the target
+        and goes on. Clean demonstrations always arrive centred, so a policy never sees how to
+        recover from a hand that is off; these show it, with the action that corrects it. (A block
+        dropped 2.5 cm off a bin's centre along the fingers' axis cannot be grasped again: an open
+        finger meets the wall.)"""
         self.miss, self._miss_rng = float(miss), rng
 
     def mark_decision(self) -> None:
@@ -125,6 +127,10 @@ class ScriptedExpert:
         x, y, z = pos
         z = max(z + sc.GRASP_Z_ABOVE, sc.PALM_MIN_Z) + 0.005
         yield from self.move_to((x, y, lift_z), tol=0.008)
+        if self.miss:  # low enough to be seen off, high enough (held object ~6 cm up) to clear bin walls
+            ex, ey = self._miss_rng.uniform(-1, 1, 2) * self.miss
+            yield from self.move_to((x + ex, y + ey, z + 0.05), tol=0.006, jitter=False)
+            yield from self.move_to((x, y, z + 0.03), tol=0.006, jitter=False)
         yield from self.move_to((x, y, z), tol=0.006, jitter=False, speed=0.6, max_steps=40)
         yield from self.set_grip(OPEN, 5)
         yield from self.move_to((x, y, lift_z), tol=0.015, jitter=False)

@@ -16,8 +16,8 @@ def record_expert_episode(env_id: str, seed: int, preset: str = "quick", reactiv
                           corrections: float = 0.0, **overrides) -> Episode:
     """One expert demonstration. Frames and their annotations are kept every `frame_every` steps
     (step 0 included); proprioception, actions, object positions and the gripper every step.
-    `corrections` > 0: every grasp first heads for a point up to that many metres off the object
-    and then corrects (`ScriptedExpert.grasp`)."""
+    `corrections` > 0: every grasp and release first heads for a point up to that many metres off
+    its target and then corrects (`ScriptedExpert.add_corrections`)."""
     own_env = env is None
     if own_env:
         env = make_env(env_id, preset, image_size=image_size, render_every=frame_every, **overrides)

@@ -95,6 +95,10 @@ class PolicyConfig:
     # while the block filled a quarter of the wrist view. Needs the frames (PIXELS batch keys)
     pixel_keypoints: int = 0
     pixel_size: int = 32
+    # the hand's proprioception in the memory's camera entries (the query step always has it). A
+    # history of hand positions lets a policy extrapolate the demonstrated path instead of looking
+    # where the object is (the copycat problem of imitation from history)
+    memory_proprio: bool = True
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -325,21 +329,26 @@ class HaloPolicy(nn.Module):
             emb = emb + self.pixel_keypoints(pixels, which)
         return emb
 
-    def embed_observations(self, features, proprio, steps, pixels=None):
+    def embed_observations(self, features, proprio, steps, pixels=None, with_proprio: bool = True):
         """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints the
-        downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d)."""
+        downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d); `with_proprio`
+        False leaves the proprioception out (memory entries with memory_proprio=False)."""
         C = self.config.num_cameras
         if self.pixel_keypoints is not None and pixels is None:
             raise ValueError(f"policy {self.config.policy!r} has pixel keypoints and needs the frames "
                              f"({K.PIXELS!r}, {K.QUERY_PIXELS!r} in training, {K.PIXELS!r} in closed loop)")
         cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :])
                             for i in range(C)], dim=-2)
-        extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
-        return cams + extra[..., None, :] + self.entry_type[:C]
+        return cams + self._extra(proprio, steps, with_proprio)[..., None, :] + self.entry_type[:C]
+
+    def _extra(self, proprio, steps, with_proprio: bool = True):
+        """What every camera entry carries besides its image: the time and (optionally) the proprioception."""
+        t = self._time(steps)
+        return t + self.proprio_mlp(self._proprio_in(proprio)) if with_proprio else t
 
     def embed_memory_inputs(self, vectors, proprio, steps):
         """vectors (..., C, M) (models/memory_inputs.py), proprio (..., P), steps (...) -> (..., C, d)."""
-        extra = self.proprio_mlp(self._proprio_in(proprio)) + self._time(steps)
+        extra = self._extra(proprio, steps, self.config.memory_proprio)
         return self.entry_mlp(vectors) + extra[..., None, :] + self.entry_type[:self.config.num_cameras]
 
     def embed_actions(self, actions, steps):
@@ -376,7 +385,8 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
             emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
-            emb = self.embed_observations(feats, proprio, frame_steps, batch.get(K.PIXELS))  # (B, F, C, d)
+            emb = self.embed_observations(feats, proprio, frame_steps, batch.get(K.PIXELS),
+                                          c.memory_proprio)  # (B, F, C, d)
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
@@ -504,8 +514,10 @@ class HaloPolicy(nn.Module):
             if K.MEMORY_INPUT_NOW not in obs:
                 raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
             self._pending_obs = self.embed_memory_inputs(obs[K.MEMORY_INPUT_NOW], obs[K.PROPRIO], steps)
-        else:
+        elif c.memory_proprio:
             self._pending_obs = obs_emb
+        else:  # the same entry without the proprioception's term
+            self._pending_obs = obs_emb - self.proprio_mlp(self._proprio_in(obs[K.PROPRIO]))[:, None]
         self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None
         self._step += c.stride
         return pred
