@@ -182,29 +182,3 @@ def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
     assert corrected.meta["corrections"] == 0.04 and "corrections" not in clean.meta
     with pytest.raises(ValueError, match="--corrections must be in"):
         CollectionSpec("ReturnToContainer-v0", "quick", episodes=1, out="x", corrections=0.5)
-
-
-def test_corrective_return_demonstrations_grasp_blocks_dropped_off_the_sink_centre(monkeypatch):
-    """With corrections, ReturnToContainer's drop spreads over the sink (a learned policy's drops do),
-    and the grasp there keeps the hand within SINK_REACH of the centre in x, where an open finger
-    clears the wall. The expert still succeeds with blocks lying further off than that."""
-    import numpy as np
-
-    from halo_policy.envs.rollout import record_expert_episode
-    from halo_policy.envs.tasks import return_to_container as rc
-
-    original, grasps = rc.ReturnToContainerExpert.grasp, []
-
-    def logged(self, pos, *args, **kwargs):
-        grasps.append((np.asarray(pos, float).copy(), self.env.body_pos("block").copy(), self.task.sink_xy.copy()))
-        return original(self, pos, *args, **kwargs)
-
-    monkeypatch.setattr(rc.ReturnToContainerExpert, "grasp", logged)
-    block_off = []
-    for seed in (4, 6, 7):  # drops 2.1, 1.7 and 2.6 cm off the centre in x
-        grasps.clear()
-        assert record_expert_episode("ReturnToContainer-v0", seed, frame_every=8, corrections=0.04).success
-        (hand, block, sink) = grasps[1]  # the grasp in the sink
-        assert abs(hand[0] - sink[0]) <= rc.SINK_REACH + 1e-9
-        block_off.append(abs(block[0] - sink[0]))
-    assert max(block_off) > rc.SINK_REACH + 0.005  # the clamp mattered, and the grasp still worked

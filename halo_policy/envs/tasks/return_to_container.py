@@ -21,10 +21,6 @@ SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.07, 0.03
 SINK_FLOOR_Z = 0.004
 CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
 REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.07, 0.03
-# the fingers open along x to 4.5 cm each side: with the hand more than ~2 cm off the sink's centre
-# in x, a finger meets the wall. So the expert grasps with its hand at most SINK_REACH off the
-# centre (the closing fingers push the block in), which reaches blocks up to ~3.3 cm off
-SINK_REACH, SINK_SPREAD = 0.015, 0.03
 
 
 @dataclass(frozen=True)
@@ -167,14 +163,9 @@ class ReturnToContainerExpert(ScriptedExpert):
         yield from self.hold(self.rng.integers(c.hold_steps[0], c.hold_steps[1] + 1))
         yield from self.grasp_body("block", lift_z=CARRY_Z)
         drop = task.sink_xy + self.rng.uniform(-0.015, 0.015, 2)
-        if self.miss:  # corrective demonstrations: a learned policy's drops land all over the sink
-            drop[0] = task.sink_xy[0] + self._miss_rng.uniform(-1, 1) * SINK_SPREAD
         yield from self.release_at((*drop, SINK_FLOOR_Z + sc.CUBE_HALF + 0.005), lift_z=CARRY_Z)
         yield from self.wander(self.rng.integers(c.delay_steps[0], c.delay_steps[1] + 1))
-        block = self.env.body_pos("block").copy()
-        if self.miss:  # (clean demonstrations keep the grasp they always had)
-            block[0] = np.clip(block[0], task.sink_xy[0] - SINK_REACH, task.sink_xy[0] + SINK_REACH)
-        yield from self.grasp(block, lift_z=CARRY_Z)
+        yield from self.grasp_body("block", lift_z=CARRY_Z)
         self.mark_decision()
         plate = self.belief["source_plate"]
         goal = task.plate_xy[plate] + self.rng.uniform(-0.012, 0.012, 2)
