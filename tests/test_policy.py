@@ -56,7 +56,7 @@ def parallel_readouts(policy, batch):
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
-    ("topk", dict(memory_proprio=False)),
+    ("topk", dict(memory_proprio=False, memory_dropout=0.5)),
     ("topk", dict(keypoints=0, token_positions=False)),
     ("topk", dict(text_tokens=3)),
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
@@ -140,6 +140,24 @@ def test_memory_without_proprio_ignores_past_hand_states_but_not_the_current_one
         torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, past))
         now = {**batch, K.QUERY_PROPRIO: batch[K.QUERY_PROPRIO] + 3.0}
         assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, now))
+
+
+def test_memory_dropout_empties_whole_episodes_in_training_only():
+    """memory_dropout: in training each episode's queries see either its whole memory or none; in
+    evaluation always the memory."""
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(memory_dropout=0.5))  # tiny configs have no other dropout
+    batch = random_episode_batch(B=16)
+    blank = {**batch, K.FRAME_VALID: torch.zeros_like(batch[K.FRAME_VALID])}
+    with torch.no_grad():
+        with_memory, without = parallel_readouts(policy.eval(), batch), parallel_readouts(policy, blank)
+        trained = parallel_readouts(policy.train(), batch)
+        torch.testing.assert_close(parallel_readouts(policy.eval(), batch), with_memory)
+    kept = [torch.allclose(trained[b], with_memory[b]) for b in range(16)]
+    dropped = [torch.allclose(trained[b], without[b]) for b in range(16)]
+    assert all(k != d for k, d in zip(kept, dropped)) and 3 <= sum(dropped) <= 13
+    with pytest.raises(ValueError, match="memory_dropout must be in"):
+        tiny_config(memory_dropout=1.0)
 
 
 def test_memory_changes_the_prediction_and_no_memory_ignores_it():

@@ -99,6 +99,10 @@ class PolicyConfig:
     # history of hand positions lets a policy extrapolate the demonstrated path instead of looking
     # where the object is (the copycat problem of imitation from history)
     memory_proprio: bool = True
+    # in training, the share of episodes in each batch whose queries see an empty memory, so the
+    # network must also act from the current observation alone (history dropout, against copying
+    # the recent past); the closed loop always sees the memory
+    memory_dropout: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -120,6 +124,8 @@ class PolicyConfig:
         if any(not 0 <= i < self.action_dim for i in self.binary_actions):
             raise ValueError(f"PolicyConfig.binary_actions {self.binary_actions} must index the {self.action_dim} "
                              "action dims")
+        if not 0.0 <= self.memory_dropout < 1.0:
+            raise ValueError(f"PolicyConfig.memory_dropout must be in [0, 1), got {self.memory_dropout}")
         if self.memory_input not in ("images", "objects", "text"):
             raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
         if self.d_model % self.n_heads:
@@ -391,6 +397,8 @@ class HaloPolicy(nn.Module):
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
         valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
+        if self.training and c.memory_dropout:
+            valid = valid & (torch.rand(B, 1, device=valid.device) >= c.memory_dropout)
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
         return emb.flatten(1, 2), entry_valid
 
