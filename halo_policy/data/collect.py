@@ -36,7 +36,7 @@ class CollectionSpec:
     image_size: int = 64
     frame_every: int = FRAME_EVERY
     spurious: float = 0.0  # > 0: the training split with a spurious cue (docs/conditions.md)
-    corrections: float = 0.0  # > 0: every grasp first misses by up to this many metres, then corrects (experts.py)
+    corrections: float = 0.0  # > 0: every grasp and release first heads up to this many metres off, then corrects (experts.py)
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config

@@ -127,7 +127,7 @@ class ScriptedExpert:
         x, y, z = pos
         z = max(z + sc.GRASP_Z_ABOVE, sc.PALM_MIN_Z) + 0.005
         yield from self.move_to((x, y, lift_z), tol=0.008)
-        if self.miss:  # low enough to be seen off, high enough (held object ~6 cm up) to clear bin walls
+        if self.miss:  # 5 cm over the drop height: the held object clears bin walls
             ex, ey = self._miss_rng.uniform(-1, 1, 2) * self.miss
             yield from self.move_to((x + ex, y + ey, z + 0.05), tol=0.006, jitter=False)
             yield from self.move_to((x, y, z + 0.03), tol=0.006, jitter=False)

@@ -339,13 +339,17 @@ class HaloPolicy(nn.Module):
         """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints the
         downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d); `with_proprio`
         False leaves the proprioception out (memory entries with memory_proprio=False)."""
+        return self._cameras(features, pixels) + self._extra(proprio, steps, with_proprio)[..., None, :]
+
+    def _cameras(self, features, pixels=None):
+        """Each camera's image embedding and entry type (..., C, d), without time or proprioception."""
         C = self.config.num_cameras
         if self.pixel_keypoints is not None and pixels is None:
             raise ValueError(f"policy {self.config.policy!r} has pixel keypoints and needs the frames "
                              f"({K.PIXELS!r}, {K.QUERY_PIXELS!r} in training, {K.PIXELS!r} in closed loop)")
         cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :])
                             for i in range(C)], dim=-2)
-        return cams + self._extra(proprio, steps, with_proprio)[..., None, :] + self.entry_type[:C]
+        return cams + self.entry_type[:C]
 
     def _extra(self, proprio, steps, with_proprio: bool = True):
         """What every camera entry carries besides its image: the time and (optionally) the proprioception."""
@@ -517,28 +521,27 @@ class HaloPolicy(nn.Module):
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
             self.state = self.backbone.append_entries(self.state, entries, keep)
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
-        pred, obs_emb = self._query_chunk(obs, steps)
+        pred, obs_emb = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
         if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
             if K.MEMORY_INPUT_NOW not in obs:
                 raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
             self._pending_obs = self.embed_memory_inputs(obs[K.MEMORY_INPUT_NOW], obs[K.PROPRIO], steps)
-        elif c.memory_proprio:
+        else:
             self._pending_obs = obs_emb
-        else:  # the same entry without the proprioception's term
-            self._pending_obs = obs_emb - self.proprio_mlp(self._proprio_in(obs[K.PROPRIO]))[:, None]
         self._pending_key = torch.as_tensor(obs[K.KEYFRAME], dtype=torch.bool).reshape(B) if c.keyframes_only else None
         self._step += c.stride
         return pred
 
     def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(the action chunk (B, horizon, A) in env units, the observation embeddings (B, C, d)) of
+        """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d)) of
         a query at `steps` on the memory as it stands."""
         c = self.config
-        obs_emb = self.embed_observations(obs[K.FEATURES], obs[K.PROPRIO], steps, obs.get(K.PIXELS))  # (B, C, d)
+        cams = self._cameras(obs[K.FEATURES], obs.get(K.PIXELS))  # (B, C, d)
+        obs_emb = cams + self._extra(obs[K.PROPRIO], steps)[:, None]
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean
         if c.binary_actions:
             dims = list(c.binary_actions)
             pred[..., dims] = torch.where(pred[..., dims] >= 0, 1.0, -1.0)
-        return pred, obs_emb
+        return pred, obs_emb if c.memory_proprio else cams + self._extra(obs[K.PROPRIO], steps, False)[:, None]
