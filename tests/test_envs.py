@@ -125,6 +125,33 @@ def test_retrieve_object_k_is_configurable():
     assert env.task.hidden["num_slots"] == 3
 
 
+def test_return_to_container_fingers_grasp_a_block_2_5cm_off(monkeypatch):
+    """ReturnToContainer widens its fingers: the expert still succeeds with every grasp aimed 2.5 cm
+    off the block, in x (the closing axis) or in y; with the shared fingers the x offset fails."""
+    from halo_policy.envs import scene as sc
+    from halo_policy.envs.experts import ScriptedExpert
+    from halo_policy.envs.tasks import return_to_container as rc
+
+    grasp = ScriptedExpert.grasp
+    offset = np.zeros(3)
+    monkeypatch.setattr(ScriptedExpert, "grasp", lambda self, pos, lift_z=0.2: grasp(self, pos + offset, lift_z))
+
+    def outcomes(dx, dy, seeds=(0, 1)):
+        offset[:] = (dx, dy, 0)
+        env = make_env("ReturnToContainer-v0", render_every=10**9)
+        out = [run_expert(env, s)["success"] for s in seeds]
+        env.close()
+        return out
+
+    assert all(outcomes(0.025, 0) + outcomes(0, 0.025))
+    monkeypatch.setattr(rc, "FINGER_OPEN", sc.FINGER_OPEN)
+    monkeypatch.setattr(rc, "FINGER_HALF_WIDTH", sc.FINGER_HALF_WIDTH)
+    assert not any(outcomes(0.025, 0))
+    other = make_env("StoreNObjects-v0", render_every=10**9)
+    assert other.finger_open == sc.FINGER_OPEN  # the other tasks keep the shared fingers
+    other.close()
+
+
 @pytest.mark.parametrize("task", TASKS)
 def test_demonstration_runs_past_success_to_the_end_of_the_script(task, episodes):
     ep = episodes[task][0]

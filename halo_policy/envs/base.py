@@ -157,6 +157,7 @@ class HaloEnv(gym.Env):
 
         scene = sc.Scene(image_size=image_size)
         task.build(scene)
+        self.finger_open = scene.finger_open
         self.model = mujoco.MjModel.from_xml_string(scene.to_xml())
         self.data = mujoco.MjData(self.model)
         self._renderer: mujoco.Renderer | None = None
@@ -257,8 +258,8 @@ class HaloEnv(gym.Env):
         self.task.failed = False
         self.grip_cmd = -1.0
         for q in self.finger_qadr:
-            self.data.qpos[q] = -sc.FINGER_OPEN
-        self.data.ctrl[self.finger_act] = -sc.FINGER_OPEN
+            self.data.qpos[q] = -self.finger_open
+        self.data.ctrl[self.finger_act] = -self.finger_open
         self.setpoint = self.hand_home.copy()
         self.task.rng = self.np_random
         self.task.initialize_episode(self.np_random)
@@ -298,7 +299,7 @@ class HaloEnv(gym.Env):
 
     def _apply_setpoint(self) -> None:
         self.data.ctrl[self.hand_act] = self.setpoint - self.hand_home
-        self.data.ctrl[self.finger_act] = -sc.FINGER_OPEN * (1.0 - self.grip_cmd) / 2.0
+        self.data.ctrl[self.finger_act] = -self.finger_open * (1.0 - self.grip_cmd) / 2.0
 
     def proprio(self) -> np.ndarray:
         vel = self.data.qvel[self.hand_dadr]

@@ -16,6 +16,7 @@ HOME = np.array([0.0, -0.05, 0.30])  # palm home position (fingertips ~0.25 m ab
 WORKSPACE_LOW = np.array([-0.36, -0.30, 0.085])  # z: the lowest palm height, fingertips just above the table
 WORKSPACE_HIGH = np.array([0.36, 0.30, 0.40])
 FINGER_OPEN = 0.045  # each finger's travel from the centre when fully open (gap 9 cm)
+FINGER_HALF_WIDTH = 0.012  # each finger's half extent in y, across the closing axis
 GRASP_Z_ABOVE = 0.047  # palm height above an object's centre when its centre is between the fingertips
 PALM_MIN_Z = 0.086  # lowest useful palm height: fingertips 4 mm above the table
 CUBE_HALF = 0.02  # the 4 cm objects
@@ -48,6 +49,10 @@ class Scene:
     equalities: list[str] = field(default_factory=list)
     actuators: list[str] = field(default_factory=list)
     extra_grippers: list[str] = field(default_factory=list)
+    # the robot's fingers; a task may widen them (build) where its grasps need more slack than its
+    # memory question is worth. A scripted partner's gripper keeps the defaults
+    finger_open: float = FINGER_OPEN
+    finger_half_width: float = FINGER_HALF_WIDTH
 
     # --- props -------------------------------------------------------------------------------
     def add_cube(self, name: str, pos, rgba, half=CUBE_HALF, mass=0.05) -> None:
@@ -140,16 +145,17 @@ class Scene:
     <geom name="floor" type="plane" size="2 2 0.05" pos="0 0 -0.75" rgba="0.25 0.25 0.27 1"/>
     <geom name="table" type="box" size="0.5 0.4 0.02" pos="0 0 -0.02" rgba="0.62 0.52 0.40 1" friction="1 0.01 0.001"/>
     <camera name="agentview" pos="{_v(front)}" xyaxes="{front_axes}" fovy="52"/>
-    {_gripper_xml("hand", HOME, cameras=True, image_size=self.image_size)}
+    {_gripper_xml("hand", HOME, True, self.image_size, self.finger_open, self.finger_half_width)}
     {"".join(self.extra_grippers)}
     {"".join(self.bodies)}
   </worldbody>
   <equality>{"".join(self.equalities)}</equality>
-  <actuator>{_gripper_actuators("hand")}{"".join(self.actuators)}</actuator>
+  <actuator>{_gripper_actuators("hand", self.finger_open)}{"".join(self.actuators)}</actuator>
 </mujoco>"""
 
 
-def _gripper_xml(prefix: str, home, cameras: bool, image_size: int) -> str:
+def _gripper_xml(prefix: str, home, cameras: bool, image_size: int, finger_open: float = FINGER_OPEN,
+                 finger_half_width: float = FINGER_HALF_WIDTH) -> str:
     cam = (f'<camera name="wrist" pos="0 -0.045 -0.02" xyaxes="1 0 0 0 0.94 0.34" fovy="75"/>' if cameras else "")
     return f"""
     <body name="{prefix}_mount" pos="{_v(home)}">
@@ -160,26 +166,26 @@ def _gripper_xml(prefix: str, home, cameras: bool, image_size: int) -> str:
         <geom name="{prefix}_palm" type="box" size="0.05 0.02 0.012" rgba="0.2 0.2 0.22 1" mass="0.5"/>
         {cam}
         <body name="{prefix}_finger_left" pos="0 0 -0.012" gravcomp="1">
-          <joint name="{prefix}_finger_left" type="slide" axis="1 0 0" range="-{FINGER_OPEN} 0" damping="2"/>
-          <geom name="{prefix}_finger_left" type="box" pos="0 0 -0.035" size="0.006 0.012 0.035" rgba="0.85 0.85 0.88 1"
+          <joint name="{prefix}_finger_left" type="slide" axis="1 0 0" range="-{finger_open} 0" damping="2"/>
+          <geom name="{prefix}_finger_left" type="box" pos="0 0 -0.035" size="0.006 {finger_half_width} 0.035" rgba="0.85 0.85 0.88 1"
                 mass="0.05" friction="1.5 0.01 0.001" condim="4"/>
         </body>
         <body name="{prefix}_finger_right" pos="0 0 -0.012" gravcomp="1">
-          <joint name="{prefix}_finger_right" type="slide" axis="-1 0 0" range="-{FINGER_OPEN} 0" damping="2"/>
-          <geom name="{prefix}_finger_right" type="box" pos="0 0 -0.035" size="0.006 0.012 0.035" rgba="0.85 0.85 0.88 1"
+          <joint name="{prefix}_finger_right" type="slide" axis="-1 0 0" range="-{finger_open} 0" damping="2"/>
+          <geom name="{prefix}_finger_right" type="box" pos="0 0 -0.035" size="0.006 {finger_half_width} 0.035" rgba="0.85 0.85 0.88 1"
                 mass="0.05" friction="1.5 0.01 0.001" condim="4"/>
         </body>
       </body>
     </body>"""
 
 
-def _gripper_actuators(prefix: str) -> str:
+def _gripper_actuators(prefix: str, finger_open: float = FINGER_OPEN) -> str:
     arm = "".join(
         f'<position name="{prefix}_{a}" joint="{prefix}_{a}" kp="1000" kv="60" forcerange="-60 60"/>' for a in "xyz"
     )
     fingers = "".join(
         f'<position name="{prefix}_finger_{s}" joint="{prefix}_finger_{s}" kp="300" forcerange="-12 12" '
-        f'ctrlrange="-{FINGER_OPEN} 0"/>'
+        f'ctrlrange="-{finger_open} 0"/>'
         for s in ("left", "right")
     )
     return arm + fingers

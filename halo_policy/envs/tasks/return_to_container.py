@@ -17,7 +17,13 @@ BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
 PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
 PLATE_RADIUS, PLATE_H, PLATE_Y = 0.05, 0.004, -0.07
 SLOT_JITTER = (0.015, 0.02)  # x, y jitter of each plate around its slot
-SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.07, 0.03
+# the sink's walls stand 10 cm from its centre: an open finger (5.5 cm travel, 6 mm thick) meets them
+# only for a block dropped more than ~3.9 cm off (at 7 cm with 4.5 cm travel, ~2.2 cm; docs/failures.md)
+SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.10, 0.03
+# wider and longer-opening fingers than the other tasks': the scripted grasp succeeds with the hand up
+# to ~2.5 cm off the block in x and in y (~1.5 and ~2 cm with the shared fingers), so that the task's
+# failures are its memory's more than its localisation's (docs/failures.md)
+FINGER_OPEN, FINGER_HALF_WIDTH = 0.055, 0.02
 SINK_FLOOR_Z = 0.004
 CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
 REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.07, 0.03
@@ -55,6 +61,7 @@ class ReturnToContainer(Task):
 
     def build(self, scene: sc.Scene) -> None:
         K = self.config.num_plates
+        scene.finger_open, scene.finger_half_width = FINGER_OPEN, FINGER_HALF_WIDTH
         self.slot_x = np.linspace(-0.17, 0.17, K) if K <= 3 else np.linspace(-0.24, 0.24, K)
         for i, x in enumerate(self.slot_x):
             scene.add_pad(f"plate{i}", (x, PLATE_Y, 0), PLATE_RADIUS, PLATE_COLOURS[i], height=PLATE_H)
