@@ -195,3 +195,15 @@ def test_spurious_split_agrees_in_training_and_not_in_evaluation(task):
         return  # its cue (when the stove went on) exists only after the expert acted: see test_collect
     assert len(trained) >= 30 and abs(np.mean(trained) - 0.9) < 0.12, np.mean(trained)
     assert np.mean(evaluated) < 0.6, np.mean(evaluated)  # chance (1/K, or 0 for StoreNObjects)
+
+
+def test_return_to_container_counts_a_block_carried_low_as_picked(monkeypatch):
+    """A block carried 12 mm lower than the expert carries it has still been picked up: the episode's
+    phases follow it through the sink and back, and the expert still succeeds (with the block
+    counted as lifted only above 7 cm, it failed these seeds)."""
+    from halo_policy.envs.tasks import return_to_container as rc
+
+    monkeypatch.setattr(rc, "CARRY_Z", rc.CARRY_Z - 0.012)
+    env = make_env("ReturnToContainer-v0", render_every=10**9)
+    assert all(run_expert(env, s)["success"] for s in (1, 2))
+    env.close()

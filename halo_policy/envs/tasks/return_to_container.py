@@ -26,7 +26,9 @@ SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.10, 0.03
 FINGER_OPEN, FINGER_HALF_WIDTH = 0.055, 0.02
 SINK_FLOOR_Z = 0.004
 CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
-REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.07, 0.03
+# the block's centre counts as lifted 2.6 cm above its resting height: carried at CARRY_Z it rides at
+# ~7.4 cm, and a policy that carries it a few mm lower (at 7 cm, the threshold of old) has still lifted it
+REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.05, 0.03
 
 
 @dataclass(frozen=True)
