@@ -430,7 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-minutes", type=float)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float, help="peak learning rate of AdamW (after the warm-up)")
-    t.add_argument("--early-stop-epochs", type=int, help="stop after this many epochs without a better validation")
+    t.add_argument("--early-stop-epochs", type=int,
+                   help="stop after this many epochs without a better validation; 0: never (the quick preset's)")
     t.add_argument("--seed", type=int)
     t.add_argument("--k", type=int, help="top-k of the retrieval layers (halo)")
     t.add_argument("--policy-option", action="append", metavar="KEY=VALUE",

@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from halo_policy.data.collect import CollectionSpec, collect
 from halo_policy.train import checkpoint as ckpt
-from halo_policy.train.loop import TrainSpec, train
+from halo_policy.train.loop import TRAIN_PRESETS, TrainConfig, TrainSpec, train
 
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.25}
@@ -44,6 +44,21 @@ def test_run_directory_and_loss(data, tmp_path):
     assert any((tmp_path / "run" / "tb").iterdir())
     policy, _ = ckpt.load_policy(tmp_path / "run")
     assert not policy.training and float(policy.action_std.min()) > 0
+
+
+def test_early_stopping_and_the_quick_preset_that_never_stops_early(data, tmp_path):
+    """With no better validation after the first epoch (a learning rate too small to move the
+    weights), patience 1 stops at epoch 2; the quick preset's 0 trains every epoch asked for."""
+    frozen = FAST | {"epochs": 4, "lr": 1e-12}
+    stopped = train(TrainSpec(data=data, out=tmp_path / "a", progress=False, policy_overrides=TINY,
+                              train_overrides=frozen | {"early_stop_epochs": 1}))
+    assert (stopped["epochs"], stopped["stop"]) == (2, "early_stop")
+    assert TRAIN_PRESETS["quick"].early_stop_epochs == 0
+    full = train(TrainSpec(data=data, out=tmp_path / "b", progress=False, policy_overrides=TINY,
+                           train_overrides=frozen | {"early_stop_epochs": 0}))
+    assert full["epochs"] == 4 and full["stop"] != "early_stop"
+    with pytest.raises(ValueError, match="early_stop_epochs"):
+        TrainConfig(early_stop_epochs=-1)
 
 
 def test_resume_continues_exactly(data, tmp_path, monkeypatch):

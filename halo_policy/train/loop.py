@@ -38,7 +38,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_epochs: int = 2
     epochs: int = 200
-    early_stop_epochs: int = 50
+    early_stop_epochs: int = 50  # 0: never stop early
     queries_per_episode: int = 64  # query strides sampled per episode in a batch
     proprio_noise: float = 0.005
     augment_copies: int = 2  # photometrically augmented feature caches (halo_policy/data/augment.py)
@@ -64,6 +64,9 @@ class TrainConfig:
         for name in ("vqa_weight", "object_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.early_stop_epochs < 0:
+            raise ValueError(f"TrainConfig.early_stop_epochs must be >= 0 (0: never stop early), got "
+                             f"{self.early_stop_epochs}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
 
@@ -71,9 +74,11 @@ class TrainConfig:
 # quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table.
 # quick uses small batches and trains to the end: on RetrieveObject, batch 16 (900 updates in the
 # budget) never learned the memory decision; at batch 4 the closed loop kept improving long after the
-# validation l1 stopped (best-validation weights of epoch 94: 0.00 success; last, epoch 337: 0.30)
+# validation l1 stopped (best-validation weights of epoch 94: 0.00 success; last, epoch 337: 0.30).
+# It never stops early, whatever --epochs says: on ReturnToContainer a training whose best validation
+# l1 came at epoch 28 stopped at 328 with 0.44 success; the same seed trained to 600 epochs gave 0.90
 TRAIN_PRESETS = {
-    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=300,
+    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=0,
                          queries_per_episode=24, max_minutes=20.0),
     "paper": TrainConfig(),
 }
@@ -291,7 +296,7 @@ def train(spec: TrainSpec) -> dict:
         pretraining = vocab is not None and loss_weights(cfg, state["epoch"] - 1)[0] == 0.0
         if pretraining:  # imitation has not started: nothing to stop early on
             state["best_val"], state["best_epoch"] = float("inf"), state["epoch"]
-        elif state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
+        elif cfg.early_stop_epochs and state["epoch"] - state["best_epoch"] >= cfg.early_stop_epochs:
             stop = "early_stop"
         elif cfg.max_minutes and state["train_seconds"] > cfg.max_minutes * 60:
             stop = "time_budget"
