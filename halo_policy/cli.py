@@ -128,6 +128,7 @@ def _cmd_train(args) -> None:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                    ("batch_size", args.batch_size), ("seed", args.seed),
                                    ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule),
+                                   ("vqa_questions", args.vqa_questions),
                                    ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr),
                                    ("object_weight", args.object_weight))
                  if v is not None}
@@ -440,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--weights", default=None)
     t.add_argument("--vqa", default=None, help="question file from `halo vqa`: co-train the text head")
     t.add_argument("--vqa-weight", type=float, help="lambda of L_IL + lambda * L_VQA (0: HALO w/o VQA)")
+    t.add_argument("--vqa-questions", type=int,
+                   help="questions per episode in a batch, next to its action queries (default 8)")
     t.add_argument("--vqa-schedule", choices=("cotrain", "pretrain"),
                    help="cotrain (mixed batches, default) or pretrain: VQA alone first, then imitation")
     t.add_argument("--object-weight", type=float,

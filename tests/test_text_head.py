@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,6 +13,7 @@ from halo_policy.models.text_head import EOS, AnswerVocabulary
 from tests.test_policy import A, C, FEAT, N_TOK, P, STRIDE, tiny_config
 
 ANSWERS = ["left", "right"]
+STEPS_NAMED = 1000
 
 
 def test_answer_vocabulary_round_trip():
@@ -26,15 +28,23 @@ def test_answer_vocabulary_round_trip():
     assert len(vocab) == 1 + len({i for a in answers for i in encode_text(a, 16)})
 
 
-def memory_question_batch(B, F_, g, vocab, opposite_question=False):
+def memory_question_batch(B, F_, g, vocab, opposite_question=False, named_frames=False):
     """Episodes whose answer is planted only in frame 0's features; questions asked at the last frames,
     beyond the local window, with the same question text every time. `opposite_question`: the second
-    question, at the same frame, has other words and asks for the other answer."""
+    question, at the same frame, has other words and asks for the other answer. `named_frames`:
+    every frame but the last holds its own answer, and each question (asked at the last frame, in
+    the same words) names the frame it asks about only through its frame reference."""
     label = torch.randint(0, 2, (B,), generator=g)
     feats = torch.randn(B, F_, C, N_TOK, FEAT, generator=g) * 0.1
-    feats[:, 0, :, :, 0] += (label.float() * 2 - 1)[:, None, None] * 3.0
     V = 2
-    wanted = torch.stack([label, 1 - label if opposite_question else label], dim=1)  # (B, V)
+    if named_frames:
+        labels = torch.randint(0, 2, (B, F_), generator=g)
+        feats[..., 0] += (labels.float() * 2 - 1)[:, :, None, None] * 3.0
+        named = torch.randint(0, F_ - 1, (B, V), generator=g)
+        wanted = labels.gather(1, named)
+    else:
+        feats[:, 0, :, :, 0] += (label.float() * 2 - 1)[:, None, None] * 3.0
+        wanted = torch.stack([label, 1 - label if opposite_question else label], dim=1)  # (B, V)
     encoded = [torch.as_tensor(vocab.encode(a, 4)) for a in ANSWERS]
     La = max(len(a) for a in encoded)
     ans = torch.zeros(B, V, La, dtype=torch.long)
@@ -47,8 +57,11 @@ def memory_question_batch(B, F_, g, vocab, opposite_question=False):
     if opposite_question:
         question[:, 1] = torch.tensor([9, 7, 11, 7])
     # the opposite question comes at the same frame, so its time does not tell it apart either
-    v_frames = torch.tensor([F_ - 1, F_ - 1] if opposite_question else [F_ - 2, F_ - 1])
+    v_frames = torch.tensor([F_ - 1, F_ - 1] if opposite_question or named_frames else [F_ - 2, F_ - 1])
     proprio = torch.zeros(B, F_, P)
+    refs = torch.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, dtype=torch.long)
+    if named_frames:
+        refs[..., 0] = named * STRIDE
     return {
         K.FEATURES: feats, K.PROPRIO: proprio, K.STRIDE_ACTIONS: torch.zeros(B, F_, STRIDE, A),
         K.FRAME_VALID: torch.ones(B, F_, dtype=torch.bool),
@@ -59,24 +72,26 @@ def memory_question_batch(B, F_, g, vocab, opposite_question=False):
         K.VQA_FEATURES: feats[:, v_frames], K.VQA_PROPRIO: proprio[:, v_frames],
         K.VQA_STEPS: (v_frames * STRIDE).expand(B, V).clone(), K.VQA_STRIDES: v_frames.expand(B, V).clone(),
         K.VQA_QUESTION: question, K.VQA_QUESTION_MASK: torch.ones(B, V, 4, dtype=torch.bool),
-        K.VQA_ANSWER: ans, K.VQA_ANSWER_MASK: amask,
+        K.VQA_ANSWER: ans, K.VQA_ANSWER_MASK: amask, K.VQA_FRAME_REFS: refs,
     }, wanted
 
 
-def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool = False, **config) -> float:
+def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool = False, named_frames: bool = False,
+                    **config) -> float:
     torch.manual_seed(0)
     vocab = AnswerVocabulary.from_answers(ANSWERS, 4)
     policy = HaloPolicy(tiny_config(use_memory=use_memory, answer_vocab=len(vocab), max_answer_tokens=4, **config))
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
     for _ in range(steps):
-        batch, _ = memory_question_batch(16, 8, g, vocab, opposite_question)
+        batch, _ = memory_question_batch(16, 8, g, vocab, opposite_question, named_frames)
         loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
     policy.eval()
-    batch, wanted = memory_question_batch(64, 8, torch.Generator().manual_seed(99), vocab, opposite_question)
+    batch, wanted = memory_question_batch(64, 8, torch.Generator().manual_seed(99), vocab, opposite_question,
+                                          named_frames)
     answers = policy.answer(batch)  # (B, V, L)
     said = [[vocab.decode(a) for a in per_episode] for per_episode in answers.tolist()]
     return sum(s == ANSWERS[int(y)] for row, ys in zip(said, wanted) for s, y in zip(row, ys)) / wanted.numel()
@@ -92,3 +107,23 @@ def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory(
 def test_the_question_words_reach_the_answer_through_several_text_tokens():
     # the same memory, two questions wanting opposite answers: right only if the words get through
     assert train_and_score(True, opposite_question=True, text_tokens=3) >= 0.95
+
+
+def test_a_question_finds_the_frame_it_names_through_its_frame_reference():
+    # seven frames each hold their own answer; the words are the same, only the named frame differs
+    with_refs = train_and_score(True, steps=STEPS_NAMED, named_frames=True)
+    without = train_and_score(True, steps=STEPS_NAMED, named_frames=True, frame_refs=False)
+    assert with_refs >= 0.95, with_refs
+    assert without <= 0.7, without  # chance is 0.5
+
+
+def test_frame_references_give_the_steps_of_the_frames_a_question_names():
+    from halo_policy.train.vqa_data import frame_reference_steps
+
+    steps = np.arange(12) * 8  # the episode's recorded frames, every 8th control step
+    assert frame_reference_steps("By frame 10, how many frames had passed since the stove was turned on?",
+                                 steps).tolist() == [80, -1]
+    assert frame_reference_steps("Was the stove on during frames 3-9?", steps).tolist() == [24, 72]
+    assert frame_reference_steps("In Frame 2, frame 5 and frame 7?", steps).tolist() == [16, 40]  # the first two
+    assert frame_reference_steps("When did the stove turn on? Was cover 1 lifted?", steps).tolist() == [-1, -1]
+    assert frame_reference_steps("In frame 40, where was the pot?", steps).tolist() == [-1, -1]  # not recorded

@@ -39,6 +39,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     from halo_policy.models.text import encode_text
     from halo_policy.train.checkpoint import load_policy
     from halo_policy.train.dataset import add_vqa_keys, load_episodes, make_batch
+    from halo_policy.train.vqa_data import vqa_pick
     from halo_policy.vqa.families import FAMILIES, answer_matches
     from halo_policy.vqa.io import load_vqa
 
@@ -81,7 +82,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
         for start in range(0, len(by_episode.get(e.index, [])), BATCH_QUESTIONS):
             chunk = by_episode[e.index][start:start + BATCH_QUESTIONS]
             batch = make_batch([e], rng, c.stride, c.horizon, 1)
-            picks = [[(r.query_frame, np.asarray(encode_text(r.question, c.max_text_tokens) or [0]), np.zeros(1, np.int64))
+            picks = [[vqa_pick(e, r.query_frame, encode_text(r.question, c.max_text_tokens) or [0], [0], r.question)
                       for r in chunk]]
             add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride,
                          None if e.pixels is None else [e.pixels])

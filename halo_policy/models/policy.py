@@ -103,6 +103,10 @@ class PolicyConfig:
     # network must also act from the current observation alone (history dropout, against copying
     # the recent past); the closed loop always sees the memory
     memory_dropout: float = 0.0
+    # a VQA question's named frames ("by frame 13") enter its tokens at the time code of that frame's
+    # step, through a learned projection (train/vqa_data.py frame_reference_steps): the question's
+    # own digits, pooled, hardly tell 13 from 31, and the memory entries are told apart by time
+    frame_refs: bool = True
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -145,7 +149,7 @@ class PolicyConfig:
     @classmethod
     def from_saved(cls, saved: dict) -> "PolicyConfig":
         """The config a run saved; fields added since then take the value the run was trained with."""
-        return cls(**({"token_positions": False, "keypoints": 0, "text_tokens": 1} | saved))
+        return cls(**({"token_positions": False, "keypoints": 0, "text_tokens": 1, "frame_refs": False} | saved))
 
 
 def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
@@ -297,6 +301,8 @@ class HaloPolicy(nn.Module):
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
+        self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
+                               if c.answer_vocab and c.frame_refs else None)
         keep = torch.ones(c.proprio_dim)
         keep[[i for i in PROPRIO_VELOCITY if i < c.proprio_dim]] = 0.0
         self.register_buffer("proprio_keep", keep, persistent=False)
@@ -423,7 +429,17 @@ class HaloPolicy(nn.Module):
         obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS],
                                       batch.get(K.VQA_PIXELS))
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
-        return self.step_tokens(obs, question.view(B, V, *question.shape[1:]), batch[K.VQA_STEPS], blank)
+        question = question.view(B, V, *question.shape[1:])
+        if self.frame_ref_proj is not None and K.VQA_FRAME_REFS in batch:
+            question = question + self._frame_refs(batch[K.VQA_FRAME_REFS])[:, :, None]
+        return self.step_tokens(obs, question, batch[K.VQA_STEPS], blank)
+
+    def _frame_refs(self, refs: torch.Tensor) -> torch.Tensor:
+        """refs (..., R) control steps of the frames a question names, -1 for none -> (..., d): each
+        named frame's time code projected by its slot's layer, summed."""
+        d = self.config.d_model
+        codes = time_embedding(refs.clamp_min(0), d) * (refs >= 0)[..., None]  # (..., R, d)
+        return sum(proj(codes[..., r, :]) for r, proj in enumerate(self.frame_ref_proj))
 
     def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0,
                 object_weight: float = 0.0) -> tuple[torch.Tensor, dict]:

@@ -273,13 +273,13 @@ def _photometric(pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, pixels=None) -> None:
-    """Add the questions `picks[b]` ((frame, question ids, answer indices) each) of every episode,
+    """Add the questions `picks[b]` (`train.vqa_data.VQAPick` each) of every episode,
     at their frames, from the same feature source (and `pixels[b]`, the frames, when the policy
     reads them) as the episode's memory."""
     B, V = len(episodes), max(1, max(len(p) for p in picks))
     _, C, n, f = episodes[0].features.shape
-    Lq = max([len(q) for p in picks for _, q, _ in p] or [1])
-    La = max([len(a) for p in picks for _, _, a in p] or [1])
+    Lq = max([len(p.question) for pick in picks for p in pick] or [1])
+    La = max([len(p.answer) for pick in picks for p in pick] or [1])
     feats = np.zeros((B, V, C, n, f), np.float32)
     proprio = np.zeros((B, V, proprios[0].shape[-1]), np.float32)
     steps = np.zeros((B, V), np.int64)
@@ -287,10 +287,11 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
     qmask = np.zeros((B, V, Lq), bool)
     answer = np.zeros((B, V, La), np.int64)
     amask = np.zeros((B, V, La), bool)
+    refs = np.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, np.int64)
     qmask[..., 0] = True  # an absent question still needs one visible token
     pix = None if pixels is None else np.zeros((B, V, *pixels[0].shape[1:]), np.uint8)
     for b, (e, pick) in enumerate(zip(episodes, picks)):
-        for v, (frame, q, a) in enumerate(pick):
+        for v, (frame, q, a, named) in enumerate(pick):
             feats[b, v] = sources[b][frame]
             if pix is not None:
                 pix[b, v] = pixels[b][frame]
@@ -298,9 +299,11 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
             steps[b, v] = e.frame_steps[frame]
             question[b, v, :len(q)], qmask[b, v, :len(q)] = q, True
             answer[b, v, :len(a)], amask[b, v, :len(a)] = a, True
+            refs[b, v] = named
     batch |= {K.VQA_FEATURES: torch.from_numpy(feats), K.VQA_PROPRIO: torch.from_numpy(proprio),
               K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
-              K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask)}
+              K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask),
+              K.VQA_FRAME_REFS: torch.from_numpy(refs)}
     if pix is not None:
         batch[K.VQA_PIXELS] = torch.from_numpy(pix)

@@ -56,7 +56,7 @@ class TrainConfig:
     object_weight: float = 0.0
 
     def __post_init__(self):
-        for name in ("lr", "batch_size", "epochs", "queries_per_episode"):
+        for name in ("lr", "batch_size", "epochs", "queries_per_episode", "vqa_questions"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.vqa_schedule not in VQA_SCHEDULES:

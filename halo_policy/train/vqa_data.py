@@ -1,16 +1,50 @@
 """VQA pairs for co-training: a question file (`halo vqa`) attached to the loaded episodes.
 
-Each kept pair becomes (frame index, question ids, answer indices) on its episode's
-`EpisodeArrays.vqa`; `make_batch(..., questions=V)` then draws V of them per episode next to the
-action queries. The answer vocabulary is built from every answer in the file.
+Each kept pair becomes a `VQAPick` (frame index, question ids, answer indices, the steps of the
+frames the question names) on its episode's `EpisodeArrays.vqa`; `make_batch(..., questions=V)`
+then draws V of them per episode next to the action queries. The answer vocabulary is built from
+every answer in the file.
 """
 
 from __future__ import annotations
 
+import re
+from typing import NamedTuple
+
 import numpy as np
 
+from halo_policy.models.batch_keys import FRAME_REFERENCE_SLOTS
 from halo_policy.models.text import encode_text
 from halo_policy.models.text_head import AnswerVocabulary
+
+
+# how a question names a recorded frame: "in frame 7", "by frame 13", "frames 3-9"
+FRAME_REFERENCE = re.compile(r"\bframes?\s+(\d+)(?:\s*-\s*(\d+))?", re.IGNORECASE)
+
+
+class VQAPick(NamedTuple):
+    frame: int  # the query frame, where the question is asked
+    question: np.ndarray  # its Qwen3 ids
+    answer: np.ndarray  # compact answer-vocabulary indices ending in EOS
+    frame_refs: np.ndarray  # (FRAME_REFERENCE_SLOTS,) control steps of the frames it names, -1: none
+
+
+def frame_reference_steps(question: str, frame_steps) -> np.ndarray:
+    """The control steps of the first frames `question` names, -1 in the slots it leaves empty (and
+    for a frame number the episode does not have). Frame numbers index the recorded frames; the
+    policy reads them at the time code of that step (PolicyConfig.frame_refs), the code its memory
+    entries carry, since a tokenised "13" is two digits the pooled question can hardly tell from "31"."""
+    frames = [int(g) for m in FRAME_REFERENCE.finditer(question) for g in m.groups() if g is not None]
+    out = np.full(FRAME_REFERENCE_SLOTS, -1, np.int64)
+    for slot, f in enumerate(frames[:FRAME_REFERENCE_SLOTS]):
+        if 0 <= f < len(frame_steps):
+            out[slot] = frame_steps[f]
+    return out
+
+
+def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str) -> VQAPick:
+    return VQAPick(frame, np.asarray(question_ids, np.int64), np.asarray(answer_ids, np.int64),
+                   frame_reference_steps(question, episode.frame_steps))
 
 
 def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int) -> tuple[AnswerVocabulary, int]:
@@ -34,7 +68,7 @@ def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: in
                                  f"frame {r.query_frame}")
             if r.question not in questions:
                 questions[r.question] = np.asarray(encode_text(r.question, max_text_tokens) or [0], np.int64)
-            e.vqa.append((r.query_frame, questions[r.question], vocab.encode(r.answer, answer_tokens)))
+            e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], vocab.encode(r.answer, answer_tokens), r.question))
     if not any(e.vqa for e in train_episodes):
         raise ValueError(f"{vqa_file}: no kept question for any training episode of {data_dir}")
     return vocab, answer_tokens
