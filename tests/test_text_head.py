@@ -28,10 +28,11 @@ def test_answer_vocabulary_round_trip():
     assert len(vocab) == 1 + len({i for a in answers for i in encode_text(a, 16)})
 
 
-def memory_question_batch(B, F_, g, vocab, opposite_question=False, named_frames=False):
+def memory_question_batch(B, F_, g, vocab, opposite_question: bool | str = False, named_frames=False):
     """Episodes whose answer is planted only in frame 0's features; questions asked at the last frames,
     beyond the local window, with the same question text every time. `opposite_question`: the second
-    question, at the same frame, has other words and asks for the other answer. `named_frames`:
+    question, at the same frame, has other words and asks for the other answer ("swapped": the same
+    words in another order). `named_frames`:
     every frame but the last holds its own answer, and each question (asked at the last frame, in
     the same words) names the frame it asks about only through its frame reference."""
     label = torch.randint(0, 2, (B,), generator=g)
@@ -54,7 +55,9 @@ def memory_question_batch(B, F_, g, vocab, opposite_question=False, named_frames
             a = encoded[int(wanted[b, v])]
             ans[b, v, :len(a)], amask[b, v, :len(a)] = a, True
     question = torch.full((B, V, 4), 7)
-    if opposite_question:
+    if opposite_question == "swapped":  # the same words in another order ("burner left of the button?")
+        question[:, 0], question[:, 1] = torch.tensor([9, 7, 11, 7]), torch.tensor([11, 7, 9, 7])
+    elif opposite_question:
         question[:, 1] = torch.tensor([9, 7, 11, 7])
     # the opposite question comes at the same frame, so its time does not tell it apart either
     v_frames = torch.tensor([F_ - 1, F_ - 1] if opposite_question or named_frames else [F_ - 2, F_ - 1])
@@ -76,7 +79,7 @@ def memory_question_batch(B, F_, g, vocab, opposite_question=False, named_frames
     }, wanted
 
 
-def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool = False, named_frames: bool = False,
+def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool | str = False, named_frames: bool = False,
                     **config) -> float:
     torch.manual_seed(0)
     vocab = AnswerVocabulary.from_answers(ANSWERS, 4)
@@ -107,6 +110,13 @@ def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory(
 def test_the_question_words_reach_the_answer_through_several_text_tokens():
     # the same memory, two questions wanting opposite answers: right only if the words get through
     assert train_and_score(True, opposite_question=True, text_tokens=3) >= 0.95
+
+
+def test_the_question_word_order_reaches_the_answer():
+    # "was the burner left of the button?" and "was the button left of the burner?" want opposite
+    # answers in the same words: only the token positions tell them apart (the positions once
+    # started 50 times smaller than the token embeddings, and this stayed at 0.5 after 500 steps)
+    assert train_and_score(True, steps=300, opposite_question="swapped") >= 0.95
 
 
 def test_a_question_finds_the_frame_it_names_through_its_frame_reference():

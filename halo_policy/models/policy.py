@@ -189,7 +189,9 @@ class TextEncoder(nn.Module):
         super().__init__()
         self.buckets = buckets
         self.embed = nn.Embedding(buckets, d)
-        self.pos = nn.Parameter(torch.randn(max_tokens, d) * 0.02)
+        # positions on the scale of the token embeddings (N(0, 1)): started 50 times smaller, the pooled
+        # question was a bag of words, and "the burner left of the button?" read as its mirror
+        self.pos = nn.Parameter(torch.randn(max_tokens, d))
         self.query = nn.Parameter(torch.randn(1, num_queries, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
