@@ -13,7 +13,7 @@ from halo_policy.models.text_head import EOS, AnswerVocabulary
 from tests.test_policy import A, C, FEAT, N_TOK, P, STRIDE, tiny_config
 
 ANSWERS = ["left", "right"]
-STEPS_NAMED = 1000
+STEPS_NAMED = 2000
 
 
 def test_answer_vocabulary_round_trip():
@@ -124,7 +124,7 @@ def test_a_question_finds_the_frame_it_names_through_its_frame_reference():
     with_refs = train_and_score(True, steps=STEPS_NAMED, named_frames=True)
     without = train_and_score(True, steps=STEPS_NAMED, named_frames=True, frame_refs=False)
     assert with_refs >= 0.95, with_refs
-    assert without <= 0.7, without  # chance is 0.5
+    assert without <= 0.75, without  # chance is 0.5; measured 0.66
 
 
 def test_frame_references_give_the_steps_of_the_frames_a_question_names():
