@@ -79,8 +79,8 @@ def memory_question_batch(B, F_, g, vocab, opposite_question: bool | str = False
     }, wanted
 
 
-def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool | str = False, named_frames: bool = False,
-                    **config) -> float:
+def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool | str = False,
+                    named_frames: bool = False, **config) -> float:
     torch.manual_seed(0)
     vocab = AnswerVocabulary.from_answers(ANSWERS, 4)
     policy = HaloPolicy(tiny_config(use_memory=use_memory, answer_vocab=len(vocab), max_answer_tokens=4, **config))

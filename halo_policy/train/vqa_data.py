@@ -43,6 +43,7 @@ def frame_reference_steps(question: str, frame_steps) -> np.ndarray:
 
 
 def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str) -> VQAPick:
+    """One pair as training and `halo eval-vqa` ask it, with the steps of the frames it names."""
     return VQAPick(frame, np.asarray(question_ids, np.int64), np.asarray(answer_ids, np.int64),
                    frame_reference_steps(question, episode.frame_steps))
 
@@ -68,7 +69,8 @@ def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: in
                                  f"frame {r.query_frame}")
             if r.question not in questions:
                 questions[r.question] = np.asarray(encode_text(r.question, max_text_tokens) or [0], np.int64)
-            e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], vocab.encode(r.answer, answer_tokens), r.question))
+            answer = vocab.encode(r.answer, answer_tokens)
+            e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], answer, r.question))
     if not any(e.vqa for e in train_episodes):
         raise ValueError(f"{vqa_file}: no kept question for any training episode of {data_dir}")
     return vocab, answer_tokens
