@@ -114,7 +114,8 @@ def _cmd_encode(args) -> None:
 def _cmd_eval_vqa(args) -> None:
     from halo_policy.eval.vqa import evaluate_vqa, format_vqa_eval
 
-    result = evaluate_vqa(args.run, args.data, args.vqa, progress=not args.no_progress, weights=args.weights)
+    result = evaluate_vqa(args.run, args.data, args.vqa, progress=not args.no_progress, weights=args.weights,
+                          split=args.split)
     print(format_vqa_eval(result))
     out = Path(args.out) if args.out else Path(args.run) / "eval_vqa.json"
     _write_json(out, result)
@@ -457,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev_q.add_argument("--vqa", default=None, help="defaults to the run's question file")
     ev_q.add_argument("--out", default=None, help="results JSON (default: RUN/eval_vqa.json)")
     ev_q.add_argument("--weights", default="last", choices=("best", "last"))
+    ev_q.add_argument("--split", default="val", choices=("val", "train"),
+                      help="with the run's own dataset: its validation episodes (default) or its training "
+                           "episodes, to see how much is memorised")
     ev_q.add_argument("--no-progress", action="store_true")
     ev_q.set_defaults(fn=_cmd_eval_vqa)
 

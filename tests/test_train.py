@@ -153,6 +153,12 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
     assert scores["episodes"] == config["data"]["val_episodes"] and scores["pairs"] > 0
     assert set(scores["families"]) <= {"counting", "location", "events", "time_frame", "relation"}
     assert all(isinstance(a["predicted"], str) for a in scores["answers"])
+    if schedule == "cotrain":  # the training episodes, to set memorisation beside held-out answers
+        seen = evaluate_vqa(out, progress=False, split="train")
+        assert seen["episodes"] == config["data"]["train_episodes"] and seen["split"] == "train"
+        assert {a["episode"] for a in seen["answers"]} <= set(config["data"]["train_episodes"])
+        with pytest.raises(ValueError, match="not the run's dataset"):
+            evaluate_vqa(out, data_dir=tmp_path, progress=False, split="train")
 
 
 def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):

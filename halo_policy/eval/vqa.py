@@ -28,11 +28,12 @@ def _majority(records, key) -> dict:
     return {k: c.most_common(1)[0][0] for k, c in counts.items()}
 
 
-def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, weights: str = "last"
-                 ) -> dict[str, Any]:
+def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, weights: str = "last",
+                 split: str = "val") -> dict[str, Any]:
     """Score the run's answers. `data_dir` defaults to the run's dataset (then its validation
     episodes are the held-out ones; any other dataset is held out entirely); `vqa_file` defaults to
-    the run's question file."""
+    the run's question file. `split="train"` scores the run's own training episodes instead: set
+    beside the held-out figures, it shows how much of the answering is memorised."""
     from tqdm import tqdm
 
     from halo_policy.data.feature_cache import open_cache
@@ -50,6 +51,11 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
         raise ValueError(f"{run_dir} was trained without VQA (no text head): train it with --vqa FILE")
     d = config["data"]
     own_data = data_dir is None or Path(data_dir).resolve() == Path(d["dir"])
+    if split not in ("val", "train"):
+        raise ValueError(f"split must be 'val' or 'train', not {split!r}")
+    if split == "train" and not own_data:
+        raise ValueError(f"split 'train' scores the run's own training episodes; {data_dir} is not the "
+                         f"run's dataset ({d['dir']})")
     data_dir = Path(d["dir"]) if data_dir is None else Path(data_dir)
     vqa_file = vqa_file or config.get("vqa")
     if vqa_file is None:
@@ -59,7 +65,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
     episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens,
                              pixel_size=c.pixel_size if c.pixel_keypoints else 0)
-    held_out = set(d["val_episodes"]) if own_data else {e.index for e in episodes}
+    held_out = set(d[f"{split}_episodes"]) if own_data else {e.index for e in episodes}
     asked = load_vqa(vqa_file, data_dir).records
     records = [r for r in asked if r.episode in held_out]
     if own_data:  # the blind baselines know the training pairs only
@@ -108,7 +114,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     overall = {k: float(np.mean([x[k if k != "accuracy" else "correct"] for x in rows]))
                for k in ("accuracy", "majority_family", "majority_question")}
     return {"run_dir": str(run_dir), "weights": weights, "data": str(data_dir), "vqa": str(vqa_file),
-            "episodes": sorted(held_out),
+            "split": split if own_data else "all", "episodes": sorted(held_out),
             "pairs": len(rows), "overall": overall, "families": families, "answers": rows}
 
 
