@@ -200,6 +200,32 @@ def test_probe_reads_separable_labels_and_not_random_ones():
         cv_accuracy(x[:3], y[:3])
 
 
+def test_event_onsets_find_the_frame_a_cue_first_shows():
+    """Each frame's features show the events so far, or (late) the count of the frame before: the
+    probe places every event at its frame in the first case and one frame late in the second."""
+    from halo_policy.analysis.probe import event_onsets
+
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(3, 64)) * 3
+
+    def episodes(lag: int) -> list[dict]:
+        eps = []
+        for i in range(20):
+            steps = np.arange(12) * 8
+            events = sorted(int(s) for s in rng.choice(np.arange(4, 88), size=2, replace=False))
+            counts = np.array([sum(e < s for e in events) for s in steps])
+            shown = np.concatenate([counts[:lag], counts[:len(counts) - lag]]) if lag else counts
+            eps.append({"features": directions[shown] + rng.normal(size=(12, 64)) * 0.3, "steps": steps,
+                        "event_steps": events, "hidden": {}})
+        return eps
+
+    on_time, late = event_onsets(episodes(0), folds=4), event_onsets(episodes(1), folds=4)
+    assert on_time["events"] == 40 and on_time["exact"] == 1.0 and on_time["mean_abs_frames"] == 0.0
+    assert [b["events"] for b in on_time["by_order"]] == [20, 20]
+    assert late["exact"] < 0.2 and late["late"] > 0.8 and late["within_one"] == 1.0
+    assert event_onsets([{**e, "event_steps": []} for e in episodes(0)]) is None
+
+
 def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     data = tmp_path / "data"
     collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
@@ -214,3 +240,5 @@ def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
         assert len(v["curve"]["t"]) == len(v["curve"]["accuracy"]) == 3
         assert 0 <= v["decision"]["accuracy"] <= 1 and v["decision"]["chance"] >= 1 / 3
     assert "target_slot" in printed and out.with_suffix(".png").stat().st_size > 0
+    onsets = result["event_onsets"]
+    assert onsets["events"] >= 6 and 0 <= onsets["exact"] <= onsets["within_one"] <= 1 and "event onsets" in printed

@@ -16,6 +16,12 @@ across the dataset (RetrieveObject's ``target_slot``, ReturnToContainer's ``sour
 High accuracy at the first frame and chance at the decision frame is what a memory task should show.
 The majority share is the chance level. Accuracy well above chance where a policy fails says the
 backbone sees what matters and the policy does not use it.
+
+Event onsets: the same probe of ``events_so_far``, fitted on every frame of the other folds'
+episodes and run over every frame of the held-out ones, says at which frame each event first shows.
+The share of events placed at their true frame (the first one after the event) bounds how exactly a
+policy or a VQA answer can tell when something happened ("for how many frames was the stove on?")
+from what each frame shows; an occluded or tiny cue shows a frame or two late.
 """
 
 from __future__ import annotations
@@ -38,30 +44,66 @@ def cv_accuracy(x: np.ndarray, y: np.ndarray, folds: int = 5, l2: float = 1e-2, 
     n = len(y)
     if n < folds:
         raise ValueError(f"{n} episodes are too few for {folds}-fold cross-validation")
-    classes, y = np.unique(y, return_inverse=True)
     order = np.random.default_rng(seed).permutation(n)
     hits = 0
     for k in range(folds):
         test = order[k::folds]
         train = np.setdiff1d(order, test)
-        mean, std = x[train].mean(0), x[train].std(0) + 1e-6
-        xt = torch.tensor((x[train] - mean) / std, dtype=torch.float32)
-        xv = torch.tensor((x[test] - mean) / std, dtype=torch.float32)
-        yt = torch.tensor(y[train])
-        w = torch.zeros(x.shape[1], len(classes), requires_grad=True)
-        b = torch.zeros(len(classes), requires_grad=True)
-        opt = torch.optim.LBFGS([w, b], max_iter=200, line_search_fn="strong_wolfe")
-
-        def closure():
-            opt.zero_grad()
-            loss = torch.nn.functional.cross_entropy(xt @ w + b, yt) + l2 * (w ** 2).sum()
-            loss.backward()
-            return loss
-
-        opt.step(closure)
-        with torch.no_grad():
-            hits += int(((xv @ w + b).argmax(1).numpy() == y[test]).sum())
+        hits += int((fit_predict(x[train], y[train], x[test], l2) == y[test]).sum())
     return hits / n
+
+
+def fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: float = 1e-2) -> np.ndarray:
+    """Fit the L2 logistic regression (LBFGS) on standardised x_train -> the labels it gives x_test."""
+    classes, y = np.unique(y_train, return_inverse=True)
+    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
+    xt = torch.tensor((x_train - mean) / std, dtype=torch.float32)
+    xv = torch.tensor((x_test - mean) / std, dtype=torch.float32)
+    yt = torch.tensor(y)
+    w = torch.zeros(x_train.shape[1], len(classes), requires_grad=True)
+    b = torch.zeros(len(classes), requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=200, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(xt @ w + b, yt) + l2 * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        return classes[(xv @ w + b).argmax(1).numpy()]
+
+
+def event_onsets(eps: list[dict[str, Any]], folds: int = 5, seed: int = 0) -> dict[str, Any] | None:
+    """Where the frame-wise probe of events_so_far first counts each event, against the first frame
+    after it, cross-validated over episodes. None when no episode has an event."""
+    labels = [np.array([_label(e, EVENTS, f) for f in range(len(e["steps"]))]) for e in eps]
+    if not any(lab.max() > 0 for lab in labels):
+        return None
+    order = np.random.default_rng(seed).permutation(len(eps))
+    errors = []
+    for k in range(folds):
+        test = order[k::folds]
+        train = np.setdiff1d(order, test)
+        said = fit_predict(np.concatenate([eps[i]["features"] for i in train]),
+                           np.concatenate([labels[i] for i in train]),
+                           np.concatenate([eps[i]["features"] for i in test]))
+        for i, counted in zip(test, np.split(said, np.cumsum([len(labels[i]) for i in test])[:-1])):
+            for n in range(1, labels[i].max() + 1):  # the n-th event: its true and its probed frame
+                seen = np.flatnonzero(counted >= n)
+                probed = seen[0] if len(seen) else len(counted)  # never seen: one frame past the end
+                errors.append((n, int(probed - np.flatnonzero(labels[i] >= n)[0])))
+    order_of, errors = np.array(errors).T
+
+    def summary(e: np.ndarray) -> dict[str, Any]:
+        return {"events": len(e), "exact": round(float(np.mean(e == 0)), 3),
+                "within_one": round(float(np.mean(np.abs(e) <= 1)), 3),
+                "late": round(float(np.mean(e > 0)), 3), "mean_abs_frames": round(float(np.abs(e).mean()), 2)}
+
+    # per event order too: a state that reverts (the stove off again) looks like the start, so later
+    # events may be harder to place from one frame than the first
+    return summary(errors) | {"by_order": [summary(errors[order_of == n]) for n in range(1, order_of.max() + 1)]}
 
 
 def _episodes(store, cache) -> list[dict[str, Any]]:
@@ -134,9 +176,10 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
         }
         if progress:
             print(f"  {name}: first {v['first']['accuracy']:.2f}, decision {v['decision']['accuracy']:.2f}", flush=True)
+    onsets = event_onsets(eps, folds) if EVENTS in names else None
     return {"kind": KIND, "data": str(data), "task": str(store.read_manifest().get("task", "?")),
             "backbone": cache.identity, "episodes": len(eps), "folds": folds, "features": int(eps[0]["features"].shape[1]),
-            "variables": variables, "seconds": round(time.perf_counter() - t0, 2)}
+            "variables": variables, "event_onsets": onsets, "seconds": round(time.perf_counter() - t0, 2)}
 
 
 def format_probe(result: dict[str, Any]) -> str:
@@ -146,6 +189,14 @@ def format_probe(result: dict[str, Any]) -> str:
     for name, v in result["variables"].items():
         lines.append(f"{name:<16}{v['first']['accuracy']:>14.2f}{v['decision']['accuracy']:>17.2f}"
                      f"{v['decision']['chance']:>19.2f}")
+    o = result.get("event_onsets")
+    if o:
+        lines.append(f"event onsets ({o['events']} events, probed on every frame): at the true frame "
+                     f"{o['exact']:.2f}, within one frame {o['within_one']:.2f}, late {o['late']:.2f}, "
+                     f"mean error {o['mean_abs_frames']:.2f} frames")
+        for n, b in enumerate(o["by_order"], 1):
+            lines.append(f"  event {n} ({b['events']}): at the true frame {b['exact']:.2f}, within one frame "
+                         f"{b['within_one']:.2f}, late {b['late']:.2f}")
     return "\n".join(lines)
 
 
