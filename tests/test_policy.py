@@ -60,6 +60,8 @@ def parallel_readouts(policy, batch):
     ("topk", dict(keypoints=0, token_positions=False)),
     ("topk", dict(text_tokens=3)),
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
+    ("topk", dict(entry_deltas=True)),
+    ("topk", dict(entry_deltas=True, memory_proprio=False)),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
@@ -140,6 +142,28 @@ def test_memory_without_proprio_ignores_past_hand_states_but_not_the_current_one
         torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, past))
         now = {**batch, K.QUERY_PROPRIO: batch[K.QUERY_PROPRIO] + 3.0}
         assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, now))
+
+
+@pytest.mark.parametrize("deltas", [True, False])
+def test_entry_deltas_tell_the_frame_of_a_change_from_the_frames_after_it(deltas):
+    """The images change once, at frame 4, and stay: with entry_deltas the entry of frame 4 differs
+    from those after it; without, it equals them (time and hand states are switched off here)."""
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(entry_deltas=deltas, use_time=False, memory_proprio=False)).eval()
+    batch = random_episode_batch()
+    f = batch[K.FEATURES]
+    f[:, :4], f[:, 4:] = f[:, :1].clone(), f[:, 4:5].clone()
+    with torch.no_grad():
+        entries, _ = policy._memory(batch)
+    cams = entries.view(2, f.shape[1], policy.config.entries_per_stride, -1)[0, :, :C]  # (F, C, d)
+    torch.testing.assert_close(cams[5], cams[6])
+    torch.testing.assert_close(cams[1], cams[2])
+    assert torch.allclose(cams[4], cams[5]) != deltas
+
+
+def test_entry_deltas_need_image_entries():
+    with pytest.raises(ValueError, match="entry_deltas needs image memory entries"):
+        tiny_config(entry_deltas=True, memory_input="objects", memory_input_dim=6)
 
 
 def test_memory_dropout_empties_whole_episodes_in_training_only():

@@ -107,6 +107,10 @@ class PolicyConfig:
     # step, through a learned projection (train/vqa_data.py frame_reference_steps): the question's
     # own digits, pooled, hardly tell 13 from 31, and the memory entries are told apart by time
     frame_refs: bool = True
+    # each camera's memory entry also carries how its image embedding changed since the previous
+    # stride, through a learned projection: a task event (the burner turning red) is a change, and
+    # the entry where it happens is then told apart from the ones after it, which look the same
+    entry_deltas: bool = False
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -132,6 +136,9 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.memory_dropout must be in [0, 1), got {self.memory_dropout}")
         if self.memory_input not in ("images", "objects", "text"):
             raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
+        if self.entry_deltas and self.memory_input != "images":
+            raise ValueError(f"PolicyConfig.entry_deltas needs image memory entries, not memory_input="
+                             f"{self.memory_input!r}")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -303,6 +310,7 @@ class HaloPolicy(nn.Module):
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
+        self.delta_proj = nn.Linear(d, d) if c.entry_deltas else None
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
                                if c.answer_vocab and c.frame_refs else None)
         keep = torch.ones(c.proprio_dim)
@@ -348,6 +356,11 @@ class HaloPolicy(nn.Module):
         downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d); `with_proprio`
         False leaves the proprioception out (memory entries with memory_proprio=False)."""
         return self._cameras(features, pixels) + self._extra(proprio, steps, with_proprio)[..., None, :]
+
+    def _entry_change(self, cams, previous):
+        """What entry_deltas adds to a frame's camera entries (..., C, d): the projected change of
+        the image embeddings `cams` since `previous` (the same shape; the frame itself at the first)."""
+        return self.delta_proj(cams - previous)
 
     def _cameras(self, features, pixels=None):
         """Each camera's image embedding and entry type (..., C, d), without time or proprioception."""
@@ -403,8 +416,10 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
             emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
-            emb = self.embed_observations(feats, proprio, frame_steps, batch.get(K.PIXELS),
-                                          c.memory_proprio)  # (B, F, C, d)
+            cams = self._cameras(feats, batch.get(K.PIXELS))  # (B, F, C, d)
+            emb = cams + self._extra(proprio, frame_steps, c.memory_proprio)[..., None, :]
+            if self.delta_proj is not None:
+                emb = emb + self._entry_change(cams, torch.cat([cams[:, :1], cams[:, :-1]], dim=1))
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
@@ -499,6 +514,7 @@ class HaloPolicy(nn.Module):
         self.state = None
         self._pending_obs = None  # the last query's observation embeddings, written at the next query
         self._pending_key = None  # and whether it was a keyframe (hand_designed)
+        self._last_cams = None  # the last stride query's image embeddings (entry_deltas)
         self._step = 0
 
     @torch.no_grad()
@@ -539,7 +555,10 @@ class HaloPolicy(nn.Module):
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
             self.state = self.backbone.append_entries(self.state, entries, keep)
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
-        pred, obs_emb = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
+        pred, obs_emb, cams = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
+        if self.delta_proj is not None:
+            obs_emb = obs_emb + self._entry_change(cams, cams if self._last_cams is None else self._last_cams)
+            self._last_cams = cams
         if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
             if K.MEMORY_INPUT_NOW not in obs:
                 raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
@@ -550,9 +569,9 @@ class HaloPolicy(nn.Module):
         self._step += c.stride
         return pred
 
-    def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d)) of
-        a query at `steps` on the memory as it stands."""
+    def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d), its
+        image embeddings (B, C, d)) of a query at `steps` on the memory as it stands."""
         c = self.config
         cams = self._cameras(obs[K.FEATURES], obs.get(K.PIXELS))  # (B, C, d)
         obs_emb = cams + self._extra(obs[K.PROPRIO], steps)[:, None]
@@ -562,4 +581,5 @@ class HaloPolicy(nn.Module):
         if c.binary_actions:
             dims = list(c.binary_actions)
             pred[..., dims] = torch.where(pred[..., dims] >= 0, 1.0, -1.0)
-        return pred, obs_emb if c.memory_proprio else cams + self._extra(obs[K.PROPRIO], steps, False)[:, None]
+        entries = obs_emb if c.memory_proprio else cams + self._extra(obs[K.PROPRIO], steps, False)[:, None]
+        return pred, entries, cams
