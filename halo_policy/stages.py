@@ -82,7 +82,7 @@ class Cell:
     data: Path
     run_dir: Path
     preset: str = "quick"
-    train_minutes: float = 0.0  # 0: the preset's own budget
+    train_minutes: float = 0.0  # 0: no time limit (the epochs decide)
     eval_episodes: int = 50
     questions: Path | None = None
     workers: int = 1
@@ -131,7 +131,7 @@ def train_and_evaluate(cell: Cell, say=print) -> list[dict[str, Any]]:
     summary = read_json(run_dir / "train_summary.json")
     if summary is None:
         say(f"[{cell.task}] train {cell.policy} (seed {cell.seed})")
-        overrides = ({"max_minutes": cell.train_minutes} if cell.train_minutes else {}) | cell.train_overrides
+        overrides = {"max_minutes": cell.train_minutes} | cell.train_overrides
         summary = train(TrainSpec(data=cell.data, out=run_dir, policy=name, preset=cell.preset,
                                   resume=(run_dir / ckpt.STATE).exists(), progress=cell.progress,
                                   train_overrides=overrides | {"seed": cell.seed},

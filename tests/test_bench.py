@@ -20,7 +20,7 @@ TASK = "RetrieveObject-v0"
 def test_bench_cells_tables_failure_and_resume(tmp_path):
     spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["halo", "no_memory", "window", "halo:k=2", "halo:bogus=1"],
                      seeds=[1], episodes=3, eval_episodes=1, jobs=2, workers=1, progress=False,
-                     train_overrides=FAST, policy_overrides=TINY)
+                     train_minutes=0, train_overrides=FAST, policy_overrides=TINY)
     said = []
     results = run_bench(spec, say=said.append)
     records = {r["policy"]: r for r in results["records"]}
@@ -33,6 +33,7 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
         assert (tmp_path / "runs" / TASK / run_label(p) / "seed1" / "eval.json").is_file()
     config = json.loads((tmp_path / "runs" / TASK / "halo__k2" / "seed1" / "config.json").read_text())
     assert config["policy"]["k"] == 2 and config["train"]["seed"] == 1
+    assert config["train"]["max_minutes"] == 0.0  # --train-minutes 0: the epochs decide, not the preset's 20
     assert config["vqa"] is not None  # halo co-trains on the question file; the others do not
     assert json.loads((tmp_path / "runs" / TASK / "window" / "seed1" / "config.json").read_text())["vqa"] is None
     md = (tmp_path / "results.md").read_text()
