@@ -48,11 +48,28 @@ def offline_runs(datasets, tmp_path_factory):
 # Recomputes every kept answer from the raw HDF5 arrays with h5py, written apart from halo_policy.vqa.
 
 
-def _raw(path: Path) -> dict:
+def _raw(path: Path, numbered_by_place=(), min_pixels: int = 4) -> dict:
     with h5py.File(path, "r") as f:
-        return {"boxes": f["object_boxes"][()].astype(int), "pixels": f["object_pixels"][()],
-                "steps": f["frame_steps"][()].astype(int), "events": json.loads(f.attrs["events"]),
-                "objects": [str(n) for n in f.attrs["object_names"]], "cameras": [str(c) for c in f.attrs["cameras"]]}
+        ep = {"boxes": f["object_boxes"][()].astype(int), "pixels": f["object_pixels"][()],
+              "steps": f["frame_steps"][()].astype(int), "events": json.loads(f.attrs["events"]),
+              "objects": [str(n) for n in f.attrs["object_names"]], "cameras": [str(c) for c in f.attrs["cameras"]]}
+    for stem in numbered_by_place:  # the files number look-alikes left to right, as the agent view first sees them
+        cam = ep["cameras"].index("agentview")
+        members = [(int(m.group(1)), o) for o, n in enumerate(ep["objects"]) if (m := re.fullmatch(rf"{stem}(\d+)", n))]
+
+        def place(member):
+            i, o = member
+            seen = np.flatnonzero((ep["pixels"][:, cam, o] >= min_pixels) & (ep["boxes"][:, cam, o, 0] >= 0))
+            b = ep["boxes"][seen[0], cam, o] if len(seen) else None
+            return (0, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, i) if b is not None else (1, 0, 0, i)
+
+        new = {i: j for (i, _), j in zip(sorted(members, key=place), sorted(i for i, _ in members))}
+        for i, o in members:
+            ep["objects"][o] = f"{stem}{new[i]}"
+        for e in ep["events"]:
+            if m := re.fullmatch(rf"(.*{stem})(\d+)", e["name"]):
+                e["name"] = f"{m.group(1)}{new[int(m.group(2))]}"
+    return ep
 
 
 def _ints(text: str) -> list[int]:
@@ -141,7 +158,8 @@ def test_every_kept_answer_matches_the_raw_annotations(task, datasets, offline_r
     path, summary = offline_runs[task]
     data = load_vqa(path, datasets / task, kept_only=False)
     min_pixels = data.header["describer"]["min_pixels"]
-    episodes = {i: _raw(p) for i, p in enumerate(DatasetStore(datasets / task).episode_paths())}
+    numbered = data.header["numbered_by_place"]
+    episodes = {i: _raw(p, numbered, min_pixels) for i, p in enumerate(DatasetStore(datasets / task).episode_paths())}
     kept = [r for r in data.records if r.kept]
     assert len(data.records) == summary["generated"] and len(kept) == summary["kept"] > 0.3 * len(data.records)
     for rec in kept:
@@ -304,3 +322,27 @@ def test_question_priors_use_the_evaluation_matcher():
     assert best_guess_hits("box", Counter(["[0, 0, 10, 10]", "not a box", "not a box"])) == 2  # unparsable: itself
     assert judge_question_priors(near + spread + boxes) == 12
     assert all(r.kept for r in spread) and not any(r.kept for r in near + boxes)
+
+
+def test_look_alike_objects_are_numbered_left_to_right():
+    """An index drawn per episode names nothing in view: plates take their numbers from where the agent
+    view first sees them, and the events that name a plate follow; a plate never seen comes last."""
+    from halo_policy.vqa.describe import EpisodeDescription, EventMark, number_by_place
+
+    names = ["block", "plate0", "plate1", "plate2", "plate3"]
+    boxes = np.zeros((2, 2, 5, 4), int)
+    visible = np.zeros((2, 2, 5), bool)
+    for o, x in ((1, 40), (2, 4), (3, 20)):  # plate0 right, plate1 left, plate2 middle
+        boxes[1, 0, o] = (x, 10, x + 6, 16)
+        visible[1, 0, o] = True
+    boxes[0, 1, 4], visible[0, 1, 4] = (0, 0, 5, 5), True  # plate3: only the wrist camera sees it
+    events = [EventMark("picked_from_plate", 3), EventMark("placed_on_plate0", 9), EventMark("placed_on_plate1", 12)]
+    desc = EpisodeDescription(0, "ReturnToContainer-v0", "put it back", ["agentview", "wrist"], names,
+                              np.array([0, 8]), boxes, visible, events)
+    out = number_by_place(desc, ("plate",))
+    assert out.object_names == names
+    assert [out.box(1, "agentview", f"plate{i}")[0] for i in range(3)] == [4, 20, 40]
+    assert out.is_visible(0, "wrist", "plate3") and not out.is_visible(1, "agentview", "plate3")
+    assert [e.name for e in out.events] == ["picked_from_plate", "placed_on_plate2", "placed_on_plate0"]
+    assert number_by_place(desc, ()) is desc
+    assert desc.box(1, "agentview", "plate0")[0] == 40  # the input is left as it was

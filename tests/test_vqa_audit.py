@@ -57,7 +57,8 @@ def test_offline_pairs_audit_as_correct(task, data, offline):
 
 def _auditor(data, task):
     with DatasetStore(data / task).open_episode(0) as ep:
-        return Auditor(GroundTruth.read(ep, 4), profile_for(task), ep.instruction)
+        profile = profile_for(task)
+        return Auditor(GroundTruth.read(ep, 4, profile.numbered_by_place), profile, ep.instruction)
 
 
 def _kept(data, offline, task, kind):

@@ -136,13 +136,42 @@ class GroundTruth:
     events: list[tuple[str, int]]  # (name, step) in step order
 
     @classmethod
-    def read(cls, reader, min_pixels: int) -> GroundTruth:
+    def read(cls, reader, min_pixels: int, numbered_by_place=()) -> GroundTruth:
         boxes = reader.read("object_boxes").astype(int)
         pixels = reader.read("object_pixels")
-        return cls(cameras=list(reader.cameras), objects=list(reader.object_names),
-                   steps=[int(s) for s in reader.read("frame_steps")],
-                   seen=(pixels >= min_pixels) & (boxes[..., 0] >= 0), boxes=boxes,
-                   events=sorted(((str(e["name"]), int(e["step"])) for e in reader.events), key=lambda e: e[1]))
+        gt = cls(cameras=list(reader.cameras), objects=list(reader.object_names),
+                 steps=[int(s) for s in reader.read("frame_steps")],
+                 seen=(pixels >= min_pixels) & (boxes[..., 0] >= 0), boxes=boxes,
+                 events=sorted(((str(e["name"]), int(e["step"])) for e in reader.events), key=lambda e: e[1]))
+        for stem in numbered_by_place:
+            gt._number_by_place(stem)
+        return gt
+
+    def _number_by_place(self, stem: str) -> None:
+        """Rename ``stem``'s members as the question files do (their header's ``numbered_by_place``): by
+        the left-to-right order of their box where the agent view first sees them, the unseen last."""
+        cam = self.cameras.index("agentview") if "agentview" in self.cameras else 0
+        pattern = re.compile(rf"^{re.escape(stem)}(\d+)$")
+        members = {int(m.group(1)): o for o, n in enumerate(self.objects) if (m := pattern.match(n))}
+
+        def place(index: int):
+            o = members[index]
+            frames = [f for f in range(self.num_frames) if self.seen[f, cam, o]]
+            if not frames:
+                return (True, 0.0, 0.0, index)
+            b = self.boxes[frames[0], cam, o]
+            return (False, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, index)
+
+        new_index = dict(zip(sorted(members, key=place), sorted(members)))
+        for index, o in members.items():
+            self.objects[o] = f"{stem}{new_index[index]}"
+        events = []
+        for name, step in self.events:
+            m = re.match(rf"^(.*{re.escape(stem)})(\d+)$", name)
+            if m and int(m.group(2)) in new_index:
+                name = f"{m.group(1)}{new_index[int(m.group(2))]}"
+            events.append((name, step))
+        self.events = events
 
     @property
     def num_frames(self) -> int:
@@ -651,7 +680,8 @@ def audit_file(file: str | Path, data: str | Path, kept_only: bool = False) -> d
     for rec in vqa.records:
         if rec.episode not in auditors:
             with store.open_episode(rec.episode) as ep:
-                auditors[rec.episode] = Auditor(GroundTruth.read(ep, min_pixels), profile, ep.instruction)
+                truth = GroundTruth.read(ep, min_pixels, header.get("numbered_by_place", ()))
+                auditors[rec.episode] = Auditor(truth, profile, ep.instruction)
         v = auditors[rec.episode].audit(rec)
         family = KIND_FAMILY.get(v.kind or "", {"count": "counting", "location": "location",
                                                 "frames": "time_frame"}.get(v.kind or "", None))

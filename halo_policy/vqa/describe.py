@@ -9,13 +9,13 @@ and everything downstream is unchanged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
 from halo_policy.data.store import DatasetError, EpisodeReader
-from halo_policy.vqa.tasks import TaskProfile, event_words
+from halo_policy.vqa.tasks import TaskProfile, event_words, split_index
 
 MIN_PIXELS = 4  # an object covering fewer pixels than this counts as not visible
 
@@ -102,6 +102,44 @@ class EpisodeDescription:
             parts += [camera_text(cam, names, self.boxes[f, c], self.visible[f, c]) for c, cam in enumerate(self.cameras)]
             lines.append(" | ".join(parts))
         return "\n".join(lines)
+
+
+def number_by_place(desc: EpisodeDescription, stems: tuple[str, ...], camera: str = "agentview") -> EpisodeDescription:
+    """``desc`` with the members of each stem in ``stems`` renumbered left to right (then top to bottom)
+    by their box centre in the first frame where ``camera`` sees them; members it never sees come last,
+    in index order. Events that name a member (``placed_on_plate2``) follow the new numbers.
+
+    Look-alike objects at places drawn per episode (plates of random colours in random slots, blocks
+    scattered at random) carry an index nothing in view shows; "plate 0" must mean something a policy
+    can see, so here it is the leftmost plate.
+    """
+    if not stems:
+        return desc
+    cam = desc.cameras.index(camera) if camera in desc.cameras else 0
+    source = list(range(len(desc.object_names)))  # position -> the position whose annotations move there
+    renamed: dict[tuple[str, int], int] = {}  # (stem, old index) -> new index
+    for stem in stems:
+        members = [(split_index(n)[1], o) for o, n in enumerate(desc.object_names)
+                   if split_index(n)[0] == stem and split_index(n)[1] is not None]
+
+        def place(member):
+            index, o = member
+            seen = np.flatnonzero(desc.visible[:, cam, o])
+            if not seen.size:
+                return (1, 0.0, 0.0, index)
+            x0, y0, x1, y1 = desc.boxes[seen[0], cam, o]
+            return (0, (x0 + x1) / 2, (y0 + y1) / 2, index)
+
+        by_index = sorted(members)
+        for (new, target), (old, o) in zip(by_index, sorted(members, key=place)):
+            source[target] = o
+            renamed[stem, old] = new
+    events = []
+    for e in desc.events:
+        stem, index = split_index(e.name)
+        owner = next((s for s in stems if stem.endswith(s) and (s, index) in renamed), None)
+        events.append(e if owner is None else EventMark(f"{stem}{renamed[owner, index]}", e.step))
+    return replace(desc, boxes=desc.boxes[:, :, source], visible=desc.visible[:, :, source], events=events)
 
 
 def camera_text(camera: str, names: list[str], boxes, visible) -> str:

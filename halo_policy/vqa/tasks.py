@@ -39,6 +39,10 @@ class TaskProfile:
     phases: tuple[Phase, ...] = ()
     # events whose age matters: name -> clause for "how many frames had passed since {...}"
     elapsed: dict[str, str] = field(default_factory=dict)
+    # stems of look-alike objects at places drawn per episode: their index would name nothing a camera
+    # shows, so each episode renumbers them left to right as the agent view first sees them
+    # (describe.number_by_place); "plate 0" is then the leftmost plate
+    numbered_by_place: tuple[str, ...] = ()
     # offline backend: query frames drawn per episode by default, so that 50 quick-preset
     # demonstrations give the paper's 20k-30k kept pairs (measured; docs/vqa.md)
     offline_draws: int = 2000
@@ -103,10 +107,12 @@ PROFILES: dict[str, TaskProfile] = {
         phases=(Phase("covers_lowered", None, "was the red block hidden under a cover"),),
     ),
     "ReturnToContainer-v0": TaskProfile(
-        offline_draws=1200,
+        offline_draws=1500,
         description=("A block rests on one of three coloured plates. The robot picks it up, puts it in the "
                      "sink, waits, then must put it back on the plate it came from. Once the block has "
-                     "left, nothing in view shows which plate that was, so the robot must remember it."),
+                     "left, nothing in view shows which plate that was, so the robot must remember it. The plates are "
+                     "numbered from left to right as the agent-view camera sees them."),
+        numbered_by_place=("plate",),
         events={"picked_from_plate": "the robot pick the block up from its plate",
                 "placed_in_sink": "the robot put the block in the sink",
                 "picked_from_sink": "the robot take the block out of the sink",
@@ -118,8 +124,10 @@ PROFILES: dict[str, TaskProfile] = {
         offline_draws=900,
         description=("Blocks stand on the table beside a tall-walled bin that hides its contents. The robot "
                      "must put exactly N blocks (N is in the instruction) into the bin, then press the "
-                     "button. It cannot see how many are already inside, so it must count them."),
+                     "button. It cannot see how many are already inside, so it must count them. The blocks are "
+                     "numbered from left to right as the agent-view camera first sees them."),
         stems={"cube": "block"},
+        numbered_by_place=("cube",),
         events={"stored_block": "the robot put a block in the bin",
                 "button_pressed": "the robot press the button"},
         counted={"blocks had been put in the bin": ("stored_block",)},
@@ -138,8 +146,10 @@ PROFILES: dict[str, TaskProfile] = {
         offline_draws=1100,
         description=("A partner gripper puts one to three purple blocks into an opaque bin and leaves. The "
                      "robot must add purple blocks from its own pile until the bin holds the total in the "
-                     "instruction, then add the green block. It must remember how many the partner stored."),
+                     "instruction, then add the green block. It must remember how many the partner stored. Blocks of one kind are "
+                     "numbered from left to right as the agent-view camera first sees them."),
         stems={"pblock": "partner block", "rblock": "purple block", "green": "green block"},
+        numbered_by_place=("pblock", "rblock"),
         events={"partner_stored_block": "the partner put a purple block in the bin",
                 "partner_gone": "the partner leave",
                 "robot_stored_block": "the robot put a purple block in the bin",
