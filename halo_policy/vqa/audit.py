@@ -156,8 +156,8 @@ class GroundTruth:
 
         def place(index: int):
             o = members[index]
-            frames = [f for f in range(self.num_frames) if self.seen[f, cam, o]]
-            if not frames:
+            frames = np.flatnonzero(self.seen[:, cam, o])
+            if not frames.size:
                 return (True, 0.0, 0.0, index)
             b = self.boxes[frames[0], cam, o]
             return (False, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, index)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from halo_policy.data.store import DatasetError, DatasetStore, open_episode, write_json
-from halo_policy.vqa.describe import AnnotationDescriber, Describer, EpisodeDescription, number_by_place
+from halo_policy.vqa.describe import Describer, EpisodeDescription, number_by_place
 from halo_policy.vqa.io import (
     VQAError, VQARecord, dataset_fingerprint, dataset_mismatch, read_header, write_vqa,
 )
@@ -155,7 +155,8 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
         "dataset": {"path": str(spec.data.resolve()), "fingerprint": fingerprint},
         "task": task, "backend": spec.backend, "seed": spec.seed,
         "questions_per_episode": spec.questions_per_episode, "episodes": len(descs),
-        "describer": describer.config(), "numbered_by_place": list(profile.numbered_by_place), **({"llm": spec.llm.header()} if spec.backend == "openai" else {}),
+        "describer": describer.config(), "numbered_by_place": list(profile.numbered_by_place),
+        **({"llm": spec.llm.header()} if spec.backend == "openai" else {}),
     }
     write_vqa(spec.out, header, records)
     seconds = time.perf_counter() - start
