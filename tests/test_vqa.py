@@ -122,7 +122,9 @@ def check_pair(ep: dict, rec: VQARecord, min_pixels: int) -> None:
             union = (b[2] - b[0]) * (b[3] - b[1]) + (now[2] - now[0]) * (now[3] - now[1]) - inter
             assert inter / union < 0.5
     elif kind == "boxes":
-        assert _ints(answer) == [v for o in idx if seen(s, o) for v in ep["boxes"][s, cam, o]]
+        shown = sorted((ep["boxes"][s, cam, o].tolist() for o in idx if seen(s, o)),
+                       key=lambda b: (b[0] + b[2], b[1] + b[3]))  # left to right, then top to bottom
+        assert _ints(answer) == [v for b in shown for v in b]
     elif kind == "events_so_far":
         names = [e["name"] for e in ep["events"] if e["step"] <= ep["steps"][s]]
         stated = []

@@ -16,7 +16,7 @@ counting       visible_count: objects of a kind seen by a camera in frame s    c
                phase_length: how many frames an interval had lasted by frame s count
                elapsed: how many frames had passed since an event by frame s   count
 location       box: one object's box in frame s and camera c                   box
-               boxes: the boxes of every object of a kind                      boxes
+               boxes: the boxes of every object of a kind, left to right       boxes
 events         events_so_far: the task events up to frame s                    events
 time_frame     event_time: the frames around an event (asked at frame t)       frames
                phase: the frames an interval between two events lasted so far  frames
@@ -95,8 +95,10 @@ def truth(desc: EpisodeDescription, q: Question, frame: int | None = None) -> An
     if k == "box":
         return desc.box(s, cam, q.objects[0]) if desc.is_visible(s, cam, q.objects[0]) else None
     if k == "boxes":
+        # listed as the frame shows them (by centre, left to right, then top to bottom), not by name: the
+        # question names no member, so the order is the image's; by index it needs every block tracked
         boxes = [desc.box(s, cam, o) for o in q.objects if desc.is_visible(s, cam, o)]
-        return boxes or None
+        return sorted(boxes, key=_centre) or None
     if k == "events_so_far":
         return [e.name for e in desc.events_until(s)] or None
     if k == "event_time":
