@@ -226,6 +226,25 @@ def test_event_onsets_find_the_frame_a_cue_first_shows():
     assert event_onsets([{**e, "event_steps": []} for e in episodes(0)]) is None
 
 
+def test_box_probe_places_boxes_the_features_encode_and_not_others():
+    """Features that carry an object's position (linearly, with noise) give boxes within IoU 0.5;
+    features of random noise do no better than the training folds' mean box."""
+    from halo_policy.analysis.probe import ridge_boxes
+
+    rng = np.random.default_rng(0)
+    mix = rng.normal(size=(2, 300))
+    x, noise, y = [], [], []
+    for _ in range(15):
+        centre = rng.uniform(10, 54, size=(12, 2))
+        y.append(np.concatenate([centre - 3, centre + 3], 1).round())
+        x.append(centre @ mix + rng.normal(size=(12, 300)) * 0.5)
+        noise.append(rng.normal(size=(12, 300)))
+    told, blind = ridge_boxes(x, y), ridge_boxes(noise, y)
+    assert told["frames"] == 180 and told["episodes"] == 15 and told["box_wh_px"] == [6.0, 6.0]
+    assert told["iou50"] > 0.9 and told["mae_px"] < 1.5
+    assert blind["iou50"] < 0.1 and blind["mae_px"] > 5 and blind["mean_box_iou50"] == told["mean_box_iou50"]
+
+
 def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     data = tmp_path / "data"
     collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
@@ -242,3 +261,7 @@ def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     assert "target_slot" in printed and out.with_suffix(".png").stat().st_size > 0
     onsets = result["event_onsets"]
     assert onsets["events"] >= 6 and 0 <= onsets["exact"] <= onsets["within_one"] <= 1 and "event onsets" in printed
+    boxes = result["locations"]  # the slot covers stay in view of the agent camera in every frame
+    assert "agentview/cover0" in boxes and "object boxes" in printed
+    for r in boxes.values():
+        assert r["frames"] >= 20 and 0 <= r["iou50"] <= 1 and 0 <= r["mean_box_iou50"] <= 1 and r["mae_px"] >= 0

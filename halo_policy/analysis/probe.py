@@ -22,6 +22,14 @@ episodes and run over every frame of the held-out ones, says at which frame each
 The share of events placed at their true frame (the first one after the event) bounds how exactly a
 policy or a VQA answer can tell when something happened ("for how many frames was the stove on?")
 from what each frame shows; an occluded or tiny cue shows a frame or two late.
+
+Object locations: ridge regression from one camera's features of a frame to an object's box in that
+frame (the answer of a ``location`` question about that frame, look-alikes numbered by place as the
+question writer numbers them), cross-validated over episodes, scored like ``halo eval-vqa`` scores a
+box (IoU >= 0.5), against the training folds' mean box. A share near the mean box's says the frozen
+tokens do not place that object even while the robot looks at it: a policy reading them cannot answer
+better from memory. The best of :data:`RIDGE_L2` is reported, which flatters the probe a little; as
+a bound on what the features hold, that is the safe side.
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ import torch
 KIND = "halo.probe"
 MAX_CLASSES = 10
 EVENTS = "events_so_far"
+RIDGE_L2 = (1e1, 1e2, 1e3, 1e4)  # on standardised features
+MIN_BOX_FRAMES = 20  # an (object, camera) seen in fewer frames is not probed
 
 
 def cv_accuracy(x: np.ndarray, y: np.ndarray, folds: int = 5, l2: float = 1e-2, seed: int = 0) -> float:
@@ -106,16 +116,98 @@ def event_onsets(eps: list[dict[str, Any]], folds: int = 5, seed: int = 0) -> di
     return summary(errors) | {"by_order": [summary(errors[order_of == n]) for n in range(1, order_of.max() + 1)]}
 
 
+def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: int = 0) -> dict[str, Any]:
+    """Cross-validated ridge regression from features x[i] (n_i, D) to boxes y[i] (n_i, 4) of episode i,
+    folds over episodes: the share of held-out boxes within IoU 0.5 and the mean absolute error per
+    coordinate (pixels), for the best l2 of :data:`RIDGE_L2` and for the training folds' mean box."""
+    from halo_policy.vqa.families import box_iou
+
+    order = np.random.default_rng(seed).permutation(len(x))
+    said = {l2: [] for l2 in RIDGE_L2}
+    mean_said, truth = [], []
+    for k in range(folds):
+        test = order[k::folds]
+        train = np.setdiff1d(order, test)
+        xt = np.concatenate([x[i] for i in train]).astype(np.float64)
+        yt = np.concatenate([y[i] for i in train]).astype(np.float64)
+        xv = np.concatenate([x[i] for i in test]).astype(np.float64)
+        mean, std = xt.mean(0), xt.std(0) + 1e-6
+        xt, xv = (xt - mean) / std, (xv - mean) / std
+        y_mean = yt.mean(0)
+        # dual form: the kernel's eigenvectors serve every l2 (rows are fewer than features here)
+        s, v = np.linalg.eigh(xt @ xt.T)
+        proj = v.T @ (yt - y_mean)
+        cross = xv @ xt.T @ v
+        for l2 in RIDGE_L2:
+            said[l2].append(cross @ (proj / (s + l2)[:, None]) + y_mean)
+        mean_said.append(np.repeat(y_mean[None], len(xv), 0))
+        truth.append(np.concatenate([y[i] for i in test]))
+    truth = np.concatenate(truth)
+
+    def score(pred: list[np.ndarray]) -> tuple[float, float]:
+        pred = np.concatenate(pred)
+        hits = np.mean([box_iou(p, t) >= 0.5 for p, t in zip(pred.tolist(), truth.tolist())])
+        return float(hits), float(np.abs(pred - truth).mean())
+
+    scores = {l2: score(p) for l2, p in said.items()}
+    best = max(RIDGE_L2, key=lambda l2: (scores[l2][0], -scores[l2][1]))
+    base = score(mean_said)
+    size = truth[:, 2:] - truth[:, :2]
+    return {"frames": len(truth), "episodes": len(x), "iou50": round(scores[best][0], 3),
+            "mae_px": round(scores[best][1], 2), "l2": best, "mean_box_iou50": round(base[0], 3),
+            "mean_box_mae_px": round(base[1], 2), "box_wh_px": [round(float(v), 1) for v in size.mean(0)]}
+
+
+def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bool = True) -> dict[str, Any]:
+    """Per (camera, object) seen in at least MIN_BOX_FRAMES frames of `folds` or more episodes: the
+    ridge probe of its box from that camera's features (:func:`ridge_boxes`), keyed "camera/object"."""
+    from halo_policy.vqa.describe import AnnotationDescriber, number_by_place
+    from halo_policy.vqa.tasks import profile_for
+
+    describer = AnnotationDescriber()
+    descs = []
+    for e in eps:
+        with store.open_episode(e["index"]) as ep:
+            if not ep.object_names:
+                return {}  # imported data without annotations: nothing to score boxes against
+            descs.append(describer.describe(ep, e["index"]))
+    stems = profile_for(descs[0].task).numbered_by_place
+    descs = [number_by_place(d, stems) for d in descs]
+    out = {}
+    names = list(dict.fromkeys(n for d in descs for n in d.object_names))  # first-seen order
+    for camera in descs[0].cameras:
+        for name in names:
+            x, y = [], []
+            for d, e in zip(descs, eps):
+                if name not in d.object_names or camera not in d.cameras:
+                    continue
+                c, o = d.camera_index(camera), d.object_names.index(name)
+                frames = np.flatnonzero(d.visible[:, c, o])
+                if len(frames):
+                    x.append(e["camera_features"][camera][frames])
+                    y.append(d.boxes[frames, c, o])
+            if len(x) < folds or sum(len(b) for b in y) < MIN_BOX_FRAMES:
+                continue
+            r = out[f"{camera}/{name}"] = ridge_boxes(x, y, folds)
+            if progress:
+                print(f"  {camera}/{name}: box IoU>=0.5 {r['iou50']:.2f} (mean box {r['mean_box_iou50']:.2f})",
+                      flush=True)
+    return out
+
+
 def _episodes(store, cache) -> list[dict[str, Any]]:
-    """Per episode: frame features (F, D), frame steps, decision frame, hidden values, event steps."""
+    """Per episode: its index, frame features (F, D) and per camera, frame steps, decision frame,
+    hidden values, event steps."""
     out = []
     for i in cache.episode_indices:
         with store.open_episode(i) as ep:
             steps = np.asarray(ep.read("frame_steps"))
             before = np.flatnonzero(steps <= ep.decision_step)
+            per_camera = [np.asarray(cache.features(i, c), np.float32).reshape(len(steps), -1)
+                          for c in cache.cameras]
             out.append({
-                "features": np.concatenate([np.asarray(cache.features(i, c), np.float32).reshape(len(steps), -1)
-                                            for c in cache.cameras], axis=1),
+                "index": i, "features": np.concatenate(per_camera, axis=1),
+                "camera_features": dict(zip(cache.cameras, per_camera)),
                 "steps": steps, "decision_frame": int(before[-1]) if len(before) else 0,
                 "hidden": ep.hidden, "event_steps": sorted(int(e["step"]) for e in ep.events),
             })
@@ -153,9 +245,10 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
     store = DatasetStore(data)
     eps = _episodes(store, cache)
     names = _variables(eps)
-    if not names:
+    locations = box_locations(store, eps, folds, progress)
+    if not names and not locations:
         raise ValueError(f"{data}: no hidden variable takes 2-{MAX_CLASSES} values across its episodes, "
-                         "and there are no task events: nothing to probe")
+                         "there are no task events and no annotated object boxes: nothing to probe")
     grid = np.linspace(0, 1, bins + 1)
 
     def score(name: str, frames: list[int]) -> dict[str, Any]:
@@ -179,7 +272,7 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
     onsets = event_onsets(eps, folds) if EVENTS in names else None
     return {"kind": KIND, "data": str(data), "task": str(store.read_manifest().get("task", "?")),
             "backbone": cache.identity, "episodes": len(eps), "folds": folds, "features": int(eps[0]["features"].shape[1]),
-            "variables": variables, "event_onsets": onsets, "seconds": round(time.perf_counter() - t0, 2)}
+            "variables": variables, "event_onsets": onsets, "locations": locations, "seconds": round(time.perf_counter() - t0, 2)}
 
 
 def format_probe(result: dict[str, Any]) -> str:
@@ -197,6 +290,16 @@ def format_probe(result: dict[str, Any]) -> str:
         for n, b in enumerate(o["by_order"], 1):
             lines.append(f"  event {n} ({b['events']}): at the true frame {b['exact']:.2f}, within one frame "
                          f"{b['within_one']:.2f}, late {b['late']:.2f}")
+    locations = result.get("locations") or {}
+    if locations:
+        lines.append("object boxes from the same frame's features of one camera (ridge; IoU >= 0.5 as eval-vqa "
+                     "scores a box):")
+        lines.append(f"{'camera/object':<28}{'frames':>8}{'box w x h':>14}{'IoU>=0.5':>10}{'(mean box)':>12}"
+                     f"{'px error':>10}{'(mean box)':>12}")
+        for key, r in locations.items():
+            w, h = r["box_wh_px"]
+            lines.append(f"{key:<28}{r['frames']:>8}{f'{w:.1f} x {h:.1f}':>14}{r['iou50']:>10.2f}"
+                         f"{r['mean_box_iou50']:>12.2f}{r['mae_px']:>10.2f}{r['mean_box_mae_px']:>12.2f}")
     return "\n".join(lines)
 
 
@@ -205,7 +308,9 @@ def plot_probe(result: dict[str, Any], path: Path) -> Path:
 
     plt = pyplot()
 
-    fig, ax = plt.subplots(figsize=(6.4, 4))
+    locations = result.get("locations") or {}
+    fig, axes = plt.subplots(1, 2 if locations else 1, figsize=(12.8 if locations else 6.4, 4), squeeze=False)
+    ax = axes[0, 0]
     for i, (name, v) in enumerate(result["variables"].items()):
         colour = f"C{i}"
         ax.plot(v["curve"]["t"], v["curve"]["accuracy"], "o-", color=colour, label=name)
@@ -215,4 +320,15 @@ def plot_probe(result: dict[str, Any], path: Path) -> Path:
     ax.set_ylim(0, 1.05)
     ax.set_title(f"{result['task']}: hidden state read from one frame ({result['backbone']})", fontsize=9)
     ax.legend(fontsize=7)
+    if locations:
+        ax, keys = axes[0, 1], list(locations)
+        at = np.arange(len(keys))
+        ax.barh(at + 0.2, [locations[k]["iou50"] for k in keys], 0.4, label="ridge probe")
+        ax.barh(at - 0.2, [locations[k]["mean_box_iou50"] for k in keys], 0.4, color="0.7", label="mean box")
+        ax.set_yticks(at, keys, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlim(0, 1.05)
+        ax.set_xlabel("share of boxes within IoU 0.5")
+        ax.set_title("object boxes from the same frame's features of one camera", fontsize=9)
+        ax.legend(fontsize=7)
     return save_figure(fig, path, dpi=120)
