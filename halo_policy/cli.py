@@ -237,7 +237,8 @@ def _cmd_probe(args) -> None:
     from halo_policy.analysis.probe import format_probe, plot_probe, probe
 
     result = probe(args.data, backbone=args.backbone, weights=args.weights, bins=args.bins, folds=args.folds,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, pixel_reader=tuple(args.pixel_reader or ()),
+                   pixel_iters=args.pixel_iters)
     _show_and_save(result, Path(args.out) if args.out else Path(args.data) / "probe.json", format_probe, plot_probe)
 
 
@@ -547,6 +548,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--weights", default=None)
     pr.add_argument("--bins", type=int, default=10, help="points of normalised episode time probed")
     pr.add_argument("--folds", type=int, default=5, help="cross-validation folds over episodes")
+    pr.add_argument("--pixel-reader", action="append", metavar="CAMERA/OBJECT",
+                    help="also train a conv net on the raw frames to place this object's box, one fifth of the "
+                         "episodes held out (repeatable; keys as in the box table, e.g. agentview/cube0)")
+    pr.add_argument("--pixel-iters", type=int, default=2000, help="training steps of each --pixel-reader net")
     pr.add_argument("--out", default=None, help="results JSON (default: DATA/probe.json; the plot beside it)")
     pr.add_argument("--no-progress", action="store_true")
     pr.set_defaults(fn=_cmd_probe)

@@ -245,12 +245,37 @@ def test_box_probe_places_boxes_the_features_encode_and_not_others():
     assert blind["iou50"] < 0.1 and blind["mae_px"] > 5 and blind["mean_box_iou50"] == told["mean_box_iou50"]
 
 
+def test_pixel_reader_learns_a_square_that_moves_and_not_one_it_cannot_see():
+    """A square drawn at a random place in every frame is placed on held-out episodes; boxes that have
+    nothing to do with the (blank) frames are fitted on the training frames at most."""
+    from halo_policy.analysis.probe import pixel_boxes
+
+    rng = np.random.default_rng(0)
+    frames, boxes, blank = [], [], []
+    for _ in range(10):
+        corner = rng.integers(2, 24, size=(16, 2))
+        img = np.zeros((16, 32, 32, 3), np.uint8)
+        for f, (x, y) in enumerate(corner):
+            img[f, y:y + 6, x:x + 6] = 255
+        frames.append(img)
+        boxes.append(np.concatenate([corner, corner + 6], 1))
+        blank.append(np.zeros_like(img))
+    seen = pixel_boxes(frames, boxes, iters=400)
+    assert seen["test_frames"] == 32 and seen["train_frames"] == 128 and seen["iters"] == 400
+    assert seen["iou50"] > 0.6 and seen["mae_px"] < 2
+    assert pixel_boxes(blank, boxes, iters=400)["iou50"] < 0.2
+
+
 def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     data = tmp_path / "data"
     collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
     out = tmp_path / "probe.json"
+    assert cli.main(["probe", "--data", str(data), "--folds", "3", "--pixel-reader", "agentview/cup",
+                     "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert "agentview/cup" in error and "agentview/cover0" in error  # the key asked for and those the data has
     assert cli.main(["probe", "--data", str(data), "--folds", "3", "--bins", "2", "--out", str(out),
-                     "--no-progress"]) == 0
+                     "--pixel-reader", "wrist/cover0", "--pixel-iters", "20", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     result = json.loads(out.read_text())
     assert result["kind"] == "halo.probe" and result["episodes"] == 6 and result["task"] == TASK
@@ -265,3 +290,5 @@ def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     assert "agentview/cover0" in boxes and "object boxes" in printed
     for r in boxes.values():
         assert r["frames"] >= 20 and 0 <= r["iou50"] <= 1 and 0 <= r["mean_box_iou50"] <= 1 and r["mae_px"] >= 0
+    assert set(boxes["wrist/cover0"]["pixel_cnn"]) >= {"iou50", "train_iou50", "mae_px"} and "conv net" in printed
+    assert not any("pixel_cnn" in r for k, r in boxes.items() if k != "wrist/cover0")

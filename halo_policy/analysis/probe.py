@@ -27,9 +27,14 @@ Object locations: ridge regression from one camera's features of a frame to an o
 frame (the answer of a ``location`` question about that frame, look-alikes numbered by place as the
 question writer numbers them), cross-validated over episodes, scored like ``halo eval-vqa`` scores a
 box (IoU >= 0.5), against the training folds' mean box. A share near the mean box's says the frozen
-tokens do not place that object even while the robot looks at it: a policy reading them cannot answer
-better from memory. The best of :data:`RIDGE_L2` is reported, which flatters the probe a little; as
+tokens do not place that object even while the robot looks at it: a linear reader of them cannot
+answer better from memory. The best of :data:`RIDGE_L2` is reported, which flatters the probe a little; as
 a bound on what the features hold, that is the safe side.
+
+Where the frozen features fail, ``pixel_reader`` asks whether the pixels hold the box: a small conv
+net (:func:`pixel_boxes`, with coordinate channels) is trained from scratch on the raw frames of four
+fifths of the episodes and scored on the rest, next to its fit on the frames it trained on. A high
+fit and a low held-out share say the episodes' layouts are too few to learn the reading from.
 """
 
 from __future__ import annotations
@@ -158,9 +163,60 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
             "mean_box_mae_px": round(base[1], 2), "box_wh_px": [round(float(v), 1) for v in size.mean(0)]}
 
 
-def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bool = True) -> dict[str, Any]:
+def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int = 5, iters: int = 2000,
+                seed: int = 0) -> dict[str, Any]:
+    """A small conv net trained from scratch on frames[i] (n_i, H, W, 3) uint8 to boxes[i] (n_i, 4) of
+    episode i, every `holdout`-th episode held out: the share of boxes within IoU 0.5 on the held-out
+    frames and on (up to 512 of) the training frames, and the held-out error per coordinate."""
+    from halo_policy.vqa.families import box_iou
+
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    test = np.zeros(len(frames), bool)
+    test[np.random.default_rng(seed).permutation(len(frames))[::holdout]] = True
+
+    def stack(which: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.tensor(np.concatenate([frames[i] for i in np.flatnonzero(which)])).permute(0, 3, 1, 2)
+        return x, torch.tensor(np.concatenate([boxes[i] for i in np.flatnonzero(which)]), dtype=torch.float32)
+
+    (xt, yt), (xv, yv) = stack(~test), stack(test)
+    H, W = xt.shape[-2:]
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
+    coords = torch.stack([xs, ys])[None]  # where a pixel is: the box is a position, convs alone do not know it
+
+    def inputs(x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x.float() / 255.0 - 0.5, coords.expand(len(x), -1, -1, -1)], 1)
+
+    net = torch.nn.Sequential(
+        torch.nn.Conv2d(5, 24, 3, 2, 1), torch.nn.GELU(), torch.nn.Conv2d(24, 32, 3, 2, 1), torch.nn.GELU(),
+        torch.nn.Conv2d(32, 64, 3, 2, 1), torch.nn.GELU(), torch.nn.Flatten(),
+        torch.nn.Linear(64 * ((H + 7) // 8) * ((W + 7) // 8), 128), torch.nn.GELU(), torch.nn.Linear(128, 4))
+    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-2)
+    centre, scale = yt.mean(0), 10.0  # pixels to the net's units
+    for _ in range(iters):
+        b = torch.randint(len(xt), (64,), generator=gen)
+        loss = (net(inputs(xt[b])) - (yt[b] - centre) / scale).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        said_v = net(inputs(xv)) * scale + centre
+        said_t = net(inputs(xt[:512])) * scale + centre
+
+    def share(pred: torch.Tensor, truth: torch.Tensor) -> float:
+        return round(float(np.mean([box_iou(a, b) >= 0.5 for a, b in zip(pred.tolist(), truth.tolist())])), 3)
+
+    return {"iou50": share(said_v, yv), "train_iou50": share(said_t, yt[:512]),
+            "mae_px": round(float((said_v - yv).abs().mean()), 2), "train_frames": len(xt), "test_frames": len(xv),
+            "iters": iters}
+
+
+def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bool = True,
+                  pixel_reader: tuple[str, ...] = (), pixel_iters: int = 2000) -> dict[str, Any]:
     """Per (camera, object) seen in at least MIN_BOX_FRAMES frames of `folds` or more episodes: the
-    ridge probe of its box from that camera's features (:func:`ridge_boxes`), keyed "camera/object"."""
+    ridge probe of its box from that camera's features (:func:`ridge_boxes`), keyed "camera/object";
+    for the keys in `pixel_reader`, also the conv net on the raw frames (:func:`pixel_boxes`)."""
     from halo_policy.vqa.describe import AnnotationDescriber, number_by_place
     from halo_policy.vqa.tasks import profile_for
 
@@ -175,9 +231,14 @@ def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bo
     descs = [number_by_place(d, stems) for d in descs]
     out = {}
     names = list(dict.fromkeys(n for d in descs for n in d.object_names))  # first-seen order
+    known = [f"{camera}/{name}" for camera in descs[0].cameras for name in names]
+    unknown = sorted(set(pixel_reader) - set(known))
+    if unknown:  # before the work, not after it
+        raise ValueError(f"--pixel-reader {', '.join(unknown)}: no such camera/object; this data has "
+                         f"{', '.join(known)}")
     for camera in descs[0].cameras:
         for name in names:
-            x, y = [], []
+            x, y, where = [], [], []
             for d, e in zip(descs, eps):
                 if name not in d.object_names or camera not in d.cameras:
                     continue
@@ -186,12 +247,22 @@ def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bo
                 if len(frames):
                     x.append(e["camera_features"][camera][frames])
                     y.append(d.boxes[frames, c, o])
+                    where.append((e["index"], frames))
+            key = f"{camera}/{name}"
             if len(x) < folds or sum(len(b) for b in y) < MIN_BOX_FRAMES:
                 continue
-            r = out[f"{camera}/{name}"] = ridge_boxes(x, y, folds)
+            r = out[key] = ridge_boxes(x, y, folds)
             if progress:
-                print(f"  {camera}/{name}: box IoU>=0.5 {r['iou50']:.2f} (mean box {r['mean_box_iou50']:.2f})",
-                      flush=True)
+                print(f"  {key}: box IoU>=0.5 {r['iou50']:.2f} (mean box {r['mean_box_iou50']:.2f})", flush=True)
+            if key in pixel_reader:
+                images = []
+                for i, frames in where:
+                    with store.open_episode(i) as ep:
+                        images.append(np.asarray(ep.read(f"frames/{camera}"))[frames])
+                r["pixel_cnn"] = pixel_boxes(images, y, holdout=folds, iters=pixel_iters)
+                if progress:
+                    print(f"  {key}: conv net on the pixels {r['pixel_cnn']['iou50']:.2f} held out, "
+                          f"{r['pixel_cnn']['train_iou50']:.2f} on its training frames", flush=True)
     return out
 
 
@@ -233,8 +304,10 @@ def _variables(eps: list[dict]) -> list[str]:
 
 
 def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None, bins: int = 10,
-          folds: int = 5, progress: bool = True) -> dict[str, Any]:
-    """The probe's figures for dataset `data` (its feature cache is built if missing)."""
+          folds: int = 5, progress: bool = True, pixel_reader: tuple[str, ...] = (),
+          pixel_iters: int = 2000) -> dict[str, Any]:
+    """The probe's figures for dataset `data` (its feature cache is built if missing); `pixel_reader`
+    names "camera/object" keys whose boxes a conv net also learns from the raw frames."""
     from halo_policy.data import DatasetStore
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.vision import build_backbone
@@ -245,7 +318,7 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
     store = DatasetStore(data)
     eps = _episodes(store, cache)
     names = _variables(eps)
-    locations = box_locations(store, eps, folds, progress)
+    locations = box_locations(store, eps, folds, progress, tuple(pixel_reader), pixel_iters)
     if not names and not locations:
         raise ValueError(f"{data}: no hidden variable takes 2-{MAX_CLASSES} values across its episodes, "
                          "there are no task events and no annotated object boxes: nothing to probe")
@@ -300,6 +373,12 @@ def format_probe(result: dict[str, Any]) -> str:
             w, h = r["box_wh_px"]
             lines.append(f"{key:<28}{r['frames']:>8}{f'{w:.1f} x {h:.1f}':>14}{r['iou50']:>10.2f}"
                          f"{r['mean_box_iou50']:>12.2f}{r['mae_px']:>10.2f}{r['mean_box_mae_px']:>12.2f}")
+        for key, r in locations.items():
+            if "pixel_cnn" in r:
+                c = r["pixel_cnn"]
+                lines.append(f"{key}: a conv net trained on the raw frames of {c['train_frames']} frames places "
+                             f"{c['iou50']:.2f} of {c['test_frames']} held-out boxes ({c['mae_px']:.2f} px off) "
+                             f"and {c['train_iou50']:.2f} of the boxes it trained on")
     return "\n".join(lines)
 
 
