@@ -242,6 +242,8 @@ def test_box_probe_places_boxes_the_features_encode_and_not_others():
     told, blind = ridge_boxes(x, y), ridge_boxes(noise, y)
     assert told["frames"] == 180 and told["episodes"] == 15 and told["box_wh_px"] == [6.0, 6.0]
     assert told["iou50"] > 0.9 and told["mae_px"] < 1.5
+    few = ridge_boxes([f[:, :40] for f in x], y)  # more frames than features: the other solver
+    assert few["iou50"] > 0.9 and few["mae_px"] < 1.5
     assert blind["iou50"] < 0.1 and blind["mae_px"] > 5 and blind["mean_box_iou50"] == told["mean_box_iou50"]
 
 

@@ -139,10 +139,14 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
         mean, std = xt.mean(0), xt.std(0) + 1e-6
         xt, xv = (xt - mean) / std, (xv - mean) / std
         y_mean = yt.mean(0)
-        # dual form: the kernel's eigenvectors serve every l2 (rows are fewer than features here)
-        s, v = np.linalg.eigh(xt @ xt.T)
-        proj = v.T @ (yt - y_mean)
-        cross = xv @ xt.T @ v
+        # one eigendecomposition serves every l2: of the kernel (dual form) when frames are fewer than
+        # features, else of the features' Gram matrix
+        if len(xt) <= xt.shape[1]:
+            s, v = np.linalg.eigh(xt @ xt.T)
+            proj, cross = v.T @ (yt - y_mean), xv @ xt.T @ v
+        else:
+            s, v = np.linalg.eigh(xt.T @ xt)
+            proj, cross = v.T @ (xt.T @ (yt - y_mean)), xv @ v
         for l2 in RIDGE_L2:
             said[l2].append(cross @ (proj / (s + l2)[:, None]) + y_mean)
         mean_said.append(np.repeat(y_mean[None], len(xv), 0))
