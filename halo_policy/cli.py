@@ -180,7 +180,8 @@ def _cmd_vqa(args) -> None:
                    **({"questions_per_episode": args.questions_per_episode} if args.questions_per_episode else {}),
                    episodes=args.episodes, workers=args.workers,
                    summary=Path(args.summary) if args.summary else None, llm=llm,
-                   perception=args.perception, perception_options=_parse_options(args.perception_option))
+                   perception=args.perception, perception_options=_parse_options(args.perception_option),
+                   progress=not args.no_progress)
     summary = generate_vqa(spec)
     print(format_summary(summary))
     print(f"pairs written to {spec.out}, summary to {spec.summary_path}")
@@ -521,6 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage 1 plug-in for data without annotations (imported): a vision model or your detector")
     q.add_argument("--perception-option", action="append", metavar="KEY=VALUE",
                    help="constructor option of the perception plug-in (repeatable)")
+    q.add_argument("--no-progress", action="store_true", help="openai: no bar over the requests")
     q.set_defaults(fn=_cmd_vqa)
 
     gr = sub.add_parser("grasps", help="where the hand closed the gripper, from a `halo eval` result")

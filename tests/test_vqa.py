@@ -267,6 +267,7 @@ def test_openai_backend_against_a_real_server(llm_server, llm_api_key, datasets,
     out = tmp_path / "llm.jsonl"
     first = generate_vqa(_llm_spec(datasets, out, llm_server, max_tokens=160))
     assert first["requests"] >= 1 and first["prompt_tokens"] > 500 and first["completion_tokens"] > 0
+    assert "vqa requests" in capsys.readouterr().err  # the progress bar over the requests
     header = read_header(out)
     assert header["backend"] == "openai" and header["llm"]["model"] == "smollm2"
     data = load_vqa(out, datasets / "RetrieveObject-v0", kept_only=False)

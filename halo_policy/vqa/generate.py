@@ -39,6 +39,7 @@ class VQASpec:
     perception: str | None = None
     perception_options: dict[str, Any] = field(default_factory=dict)
     workers: int = 2  # offline backend: episodes synthesised and judged side by side
+    progress: bool = True  # openai backend: a bar over the requests (the offline one takes seconds)
 
     def __post_init__(self):
         self.data, self.out = Path(self.data), Path(self.out)
@@ -148,7 +149,7 @@ def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str,
         records = offline_records(descs, profile, spec.questions_per_episode, spec.seed, spec.workers)
     else:
         backend = OpenAIBackend(spec.llm, spec.cache_dir, data=spec.data)
-        records = backend.run(descs, profile, spec.questions_per_episode, spec.seed)
+        records = backend.run(descs, profile, spec.questions_per_episode, spec.seed, progress=spec.progress)
         backend_info = backend.summary()
     judge_question_priors(records)
     header = {

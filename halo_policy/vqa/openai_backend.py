@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from halo_policy.vqa.describe import EpisodeDescription
 from halo_policy.vqa.families import NA
@@ -326,7 +327,7 @@ class OpenAIBackend:
         return records
 
     def run(self, descs: list[EpisodeDescription], profile: TaskProfile, questions_per_episode: int,
-            seed: int) -> list[VQARecord]:
+            seed: int, progress: bool = False) -> list[VQARecord]:
         jobs = []
         single = self.cfg.pipeline == "single_prompt"
         for desc in descs:
@@ -335,8 +336,11 @@ class OpenAIBackend:
             k = len(frames) if single else self.cfg.frames_per_request
             jobs += [(desc, sorted(frames[i:i + k])) for i in range(0, len(frames), k)]
         work = self._single if single else self._chunk
-        with ThreadPoolExecutor(max_workers=self.cfg.concurrency) as pool:
+        bar = tqdm(total=len(jobs), desc="vqa requests", unit="req", disable=not progress, leave=False)
+        with bar, ThreadPoolExecutor(max_workers=self.cfg.concurrency) as pool:
             futures = [pool.submit(work, desc, profile, frames) for desc, frames in jobs]
+            for f in futures:
+                f.add_done_callback(lambda _: bar.update())
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)
             failed = [f for f in done if f.exception() is not None]
             if failed:
