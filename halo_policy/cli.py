@@ -239,7 +239,7 @@ def _cmd_probe(args) -> None:
 
     result = probe(args.data, backbone=args.backbone, weights=args.weights, bins=args.bins, folds=args.folds,
                    progress=not args.no_progress, pixel_reader=tuple(args.pixel_reader or ()),
-                   pixel_iters=args.pixel_iters)
+                   pixel_iters=args.pixel_iters, pixel_shift=args.pixel_shift)
     _show_and_save(result, Path(args.out) if args.out else Path(args.data) / "probe.json", format_probe, plot_probe)
 
 
@@ -554,6 +554,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also train a conv net on the raw frames to place this object's box, one fifth of the "
                          "episodes held out (repeatable; keys as in the box table, e.g. agentview/cube0)")
     pr.add_argument("--pixel-iters", type=int, default=2000, help="training steps of each --pixel-reader net")
+    pr.add_argument("--pixel-shift", type=int, default=0, metavar="PX",
+                    help="move each --pixel-reader training image (and its box) by up to PX pixels: new layouts")
     pr.add_argument("--out", default=None, help="results JSON (default: DATA/probe.json; the plot beside it)")
     pr.add_argument("--no-progress", action="store_true")
     pr.set_defaults(fn=_cmd_probe)

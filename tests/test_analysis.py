@@ -268,6 +268,21 @@ def test_pixel_reader_learns_a_square_that_moves_and_not_one_it_cannot_see():
     assert pixel_boxes(blank, boxes, iters=400)["iou50"] < 0.2
 
 
+def test_shifted_images_keep_their_box_on_the_object():
+    import torch
+
+    from halo_policy.analysis.probe import shift_batch
+
+    x = torch.zeros(32, 3, 24, 24)
+    x[:, :, 8:12, 10:16] = 1.0  # the object: rows 8-11, columns 10-15
+    y = torch.tensor([[10, 8, 16, 12]] * 32)
+    moved, boxes = shift_batch(x, y, 5, torch.Generator().manual_seed(0))
+    assert moved.shape == x.shape and len({tuple(b) for b in boxes.tolist()}) > 5  # each image its own shift
+    for img, (x0, y0, x1, y1) in zip(moved, boxes.tolist()):
+        rows, cols = torch.nonzero(img[0] > 0.5, as_tuple=True)
+        assert (rows.min(), rows.max() + 1, cols.min(), cols.max() + 1) == (y0, y1, x0, x1)
+
+
 def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     data = tmp_path / "data"
     collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
@@ -277,7 +292,7 @@ def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     error = capsys.readouterr().err
     assert "agentview/cup" in error and "agentview/cover0" in error  # the key asked for and those the data has
     assert cli.main(["probe", "--data", str(data), "--folds", "3", "--bins", "2", "--out", str(out),
-                     "--pixel-reader", "wrist/cover0", "--pixel-iters", "20", "--no-progress"]) == 0
+                     "--pixel-reader", "wrist/cover0", "--pixel-iters", "20", "--pixel-shift", "2", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     result = json.loads(out.read_text())
     assert result["kind"] == "halo.probe" and result["episodes"] == 6 and result["task"] == TASK
@@ -293,4 +308,5 @@ def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     for r in boxes.values():
         assert r["frames"] >= 20 and 0 <= r["iou50"] <= 1 and 0 <= r["mean_box_iou50"] <= 1 and r["mae_px"] >= 0
     assert set(boxes["wrist/cover0"]["pixel_cnn"]) >= {"iou50", "train_iou50", "mae_px"} and "conv net" in printed
+    assert boxes["wrist/cover0"]["pixel_cnn"]["shift"] == 2 and "moved by up to 2 px" in printed
     assert not any("pixel_cnn" in r for k, r in boxes.items() if k != "wrist/cover0")

@@ -167,11 +167,26 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
             "mean_box_mae_px": round(base[1], 2), "box_wh_px": [round(float(v), 1) for v in size.mean(0)]}
 
 
+def shift_batch(x: torch.Tensor, y: torch.Tensor, shift: int,
+                gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each image of x (B, 3, H, W) moved by its own random (dx, dy) in [-shift, shift] (edges
+    replicated) and its box y (B, 4) with it: new layouts from the ones recorded."""
+    H, W = x.shape[-2:]
+    padded = torch.nn.functional.pad(x.float(), (shift,) * 4, mode="replicate")
+    d = torch.randint(-shift, shift + 1, (len(x), 2), generator=gen)
+    out = torch.stack([padded[i, :, shift - dy:shift - dy + H, shift - dx:shift - dx + W]
+                       for i, (dx, dy) in enumerate(d.tolist())])
+    moved = y + d.repeat(1, 2)
+    return out, torch.stack([moved[:, 0].clamp(0, W), moved[:, 1].clamp(0, H),
+                             moved[:, 2].clamp(0, W), moved[:, 3].clamp(0, H)], 1)
+
+
 def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int = 5, iters: int = 2000,
-                seed: int = 0) -> dict[str, Any]:
+                seed: int = 0, shift: int = 0) -> dict[str, Any]:
     """A small conv net trained from scratch on frames[i] (n_i, H, W, 3) uint8 to boxes[i] (n_i, 4) of
     episode i, every `holdout`-th episode held out: the share of boxes within IoU 0.5 on the held-out
-    frames and on (up to 512 of) the training frames, and the held-out error per coordinate."""
+    frames and on (up to 512 of) the training frames, and the held-out error per coordinate. With
+    `shift` > 0 each training batch is moved by up to that many pixels (:func:`shift_batch`)."""
     from halo_policy.vqa.families import box_iou
 
     gen = torch.Generator().manual_seed(seed)
@@ -199,7 +214,8 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
     centre, scale = yt.mean(0), 10.0  # pixels to the net's units
     for _ in range(iters):
         b = torch.randint(len(xt), (64,), generator=gen)
-        loss = (net(inputs(xt[b])) - (yt[b] - centre) / scale).abs().mean()
+        x, y = shift_batch(xt[b], yt[b], shift, gen) if shift else (xt[b], yt[b])
+        loss = (net(inputs(x)) - (y - centre) / scale).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -213,11 +229,11 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
 
     return {"iou50": share(said_v, yv), "train_iou50": share(said_t, yt[:512]),
             "mae_px": round(float((said_v - yv).abs().mean()), 2), "train_frames": len(xt), "test_frames": len(xv),
-            "iters": iters}
+            "iters": iters, "shift": shift}
 
 
 def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bool = True,
-                  pixel_reader: tuple[str, ...] = (), pixel_iters: int = 2000) -> dict[str, Any]:
+                  pixel_reader: tuple[str, ...] = (), pixel_iters: int = 2000, pixel_shift: int = 0) -> dict[str, Any]:
     """Per (camera, object) seen in at least MIN_BOX_FRAMES frames of `folds` or more episodes: the
     ridge probe of its box from that camera's features (:func:`ridge_boxes`), keyed "camera/object";
     for the keys in `pixel_reader`, also the conv net on the raw frames (:func:`pixel_boxes`)."""
@@ -263,7 +279,7 @@ def box_locations(store, eps: list[dict[str, Any]], folds: int = 5, progress: bo
                 for i, frames in where:
                     with store.open_episode(i) as ep:
                         images.append(np.asarray(ep.read(f"frames/{camera}"))[frames])
-                r["pixel_cnn"] = pixel_boxes(images, y, holdout=folds, iters=pixel_iters)
+                r["pixel_cnn"] = pixel_boxes(images, y, holdout=folds, iters=pixel_iters, shift=pixel_shift)
                 if progress:
                     print(f"  {key}: conv net on the pixels {r['pixel_cnn']['iou50']:.2f} held out, "
                           f"{r['pixel_cnn']['train_iou50']:.2f} on its training frames", flush=True)
@@ -309,7 +325,7 @@ def _variables(eps: list[dict]) -> list[str]:
 
 def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None, bins: int = 10,
           folds: int = 5, progress: bool = True, pixel_reader: tuple[str, ...] = (),
-          pixel_iters: int = 2000) -> dict[str, Any]:
+          pixel_iters: int = 2000, pixel_shift: int = 0) -> dict[str, Any]:
     """The probe's figures for dataset `data` (its feature cache is built if missing); `pixel_reader`
     names "camera/object" keys whose boxes a conv net also learns from the raw frames."""
     from halo_policy.data import DatasetStore
@@ -322,7 +338,7 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
     store = DatasetStore(data)
     eps = _episodes(store, cache)
     names = _variables(eps)
-    locations = box_locations(store, eps, folds, progress, tuple(pixel_reader), pixel_iters)
+    locations = box_locations(store, eps, folds, progress, tuple(pixel_reader), pixel_iters, pixel_shift)
     if not names and not locations:
         raise ValueError(f"{data}: no hidden variable takes 2-{MAX_CLASSES} values across its episodes, "
                          "there are no task events and no annotated object boxes: nothing to probe")
@@ -349,7 +365,8 @@ def probe(data, backbone: str = "efficientnet_lite0", weights: str | None = None
     onsets = event_onsets(eps, folds) if EVENTS in names else None
     return {"kind": KIND, "data": str(data), "task": str(store.read_manifest().get("task", "?")),
             "backbone": cache.identity, "episodes": len(eps), "folds": folds, "features": int(eps[0]["features"].shape[1]),
-            "variables": variables, "event_onsets": onsets, "locations": locations, "seconds": round(time.perf_counter() - t0, 2)}
+            "variables": variables, "event_onsets": onsets, "locations": locations,
+            "seconds": round(time.perf_counter() - t0, 2)}
 
 
 def format_probe(result: dict[str, Any]) -> str:
@@ -380,8 +397,9 @@ def format_probe(result: dict[str, Any]) -> str:
         for key, r in locations.items():
             if "pixel_cnn" in r:
                 c = r["pixel_cnn"]
-                lines.append(f"{key}: a conv net trained on the raw frames of {c['train_frames']} frames places "
-                             f"{c['iou50']:.2f} of {c['test_frames']} held-out boxes ({c['mae_px']:.2f} px off) "
+                moved = f", moved by up to {c['shift']} px," if c.get("shift") else ""
+                lines.append(f"{key}: a conv net trained on the raw frames of {c['train_frames']} frames{moved} "
+                             f"places {c['iou50']:.2f} of {c['test_frames']} held-out boxes ({c['mae_px']:.2f} px off) "
                              f"and {c['train_iou50']:.2f} of the boxes it trained on")
     return "\n".join(lines)
 
