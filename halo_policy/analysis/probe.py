@@ -121,12 +121,18 @@ def event_onsets(eps: list[dict[str, Any]], folds: int = 5, seed: int = 0) -> di
     return summary(errors) | {"by_order": [summary(errors[order_of == n]) for n in range(1, order_of.max() + 1)]}
 
 
+def box_hits(pred, truth) -> float:
+    """The share of predicted boxes (N, 4) that `halo eval-vqa` would count right against truth (N, 4)."""
+    from halo_policy.vqa.families import values_match
+
+    pairs = zip(np.asarray(pred).tolist(), np.asarray(truth).tolist())
+    return float(np.mean([values_match("box", p, t) for p, t in pairs]))
+
+
 def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: int = 0) -> dict[str, Any]:
     """Cross-validated ridge regression from features x[i] (n_i, D) to boxes y[i] (n_i, 4) of episode i,
     folds over episodes: the share of held-out boxes within IoU 0.5 and the mean absolute error per
     coordinate (pixels), for the best l2 of :data:`RIDGE_L2` and for the training folds' mean box."""
-    from halo_policy.vqa.families import box_iou
-
     order = np.random.default_rng(seed).permutation(len(x))
     said = {l2: [] for l2 in RIDGE_L2}
     mean_said, truth = [], []
@@ -155,8 +161,7 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
 
     def score(pred: list[np.ndarray]) -> tuple[float, float]:
         pred = np.concatenate(pred)
-        hits = np.mean([box_iou(p, t) >= 0.5 for p, t in zip(pred.tolist(), truth.tolist())])
-        return float(hits), float(np.abs(pred - truth).mean())
+        return box_hits(pred, truth), float(np.abs(pred - truth).mean())
 
     scores = {l2: score(p) for l2, p in said.items()}
     best = max(RIDGE_L2, key=lambda l2: (scores[l2][0], -scores[l2][1]))
@@ -176,9 +181,8 @@ def shift_batch(x: torch.Tensor, y: torch.Tensor, shift: int,
     d = torch.randint(-shift, shift + 1, (len(x), 2), generator=gen)
     out = torch.stack([padded[i, :, shift - dy:shift - dy + H, shift - dx:shift - dx + W]
                        for i, (dx, dy) in enumerate(d.tolist())])
-    moved = y + d.repeat(1, 2)
-    return out, torch.stack([moved[:, 0].clamp(0, W), moved[:, 1].clamp(0, H),
-                             moved[:, 2].clamp(0, W), moved[:, 3].clamp(0, H)], 1)
+    inside = torch.tensor([W, H, W, H], dtype=y.dtype)  # a box moved past an edge is cut there
+    return out, (y + d.repeat(1, 2)).clamp(min=torch.zeros_like(inside), max=inside)
 
 
 def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int = 5, iters: int = 2000,
@@ -187,8 +191,6 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
     episode i, every `holdout`-th episode held out: the share of boxes within IoU 0.5 on the held-out
     frames and on (up to 512 of) the training frames, and the held-out error per coordinate. With
     `shift` > 0 each training batch is moved by up to that many pixels (:func:`shift_batch`)."""
-    from halo_policy.vqa.families import box_iou
-
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     test = np.zeros(len(frames), bool)
@@ -224,10 +226,7 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
         said_v = net(inputs(xv)) * scale + centre
         said_t = net(inputs(xt[:512])) * scale + centre
 
-    def share(pred: torch.Tensor, truth: torch.Tensor) -> float:
-        return round(float(np.mean([box_iou(a, b) >= 0.5 for a, b in zip(pred.tolist(), truth.tolist())])), 3)
-
-    return {"iou50": share(said_v, yv), "train_iou50": share(said_t, yt[:512]),
+    return {"iou50": round(box_hits(said_v, yv), 3), "train_iou50": round(box_hits(said_t, yt[:512]), 3),
             "mae_px": round(float((said_v - yv).abs().mean()), 2), "train_frames": len(xt), "test_frames": len(xv),
             "iters": iters, "shift": shift}
 
@@ -294,11 +293,11 @@ def _episodes(store, cache) -> list[dict[str, Any]]:
         with store.open_episode(i) as ep:
             steps = np.asarray(ep.read("frame_steps"))
             before = np.flatnonzero(steps <= ep.decision_step)
-            per_camera = [np.asarray(cache.features(i, c), np.float32).reshape(len(steps), -1)
-                          for c in cache.cameras]
+            features = np.concatenate([np.asarray(cache.features(i, c), np.float32).reshape(len(steps), -1)
+                                       for c in cache.cameras], axis=1)
             out.append({
-                "index": i, "features": np.concatenate(per_camera, axis=1),
-                "camera_features": dict(zip(cache.cameras, per_camera)),
+                "index": i, "features": features,  # the cameras side by side, equal widths
+                "camera_features": dict(zip(cache.cameras, np.split(features, len(cache.cameras), axis=1))),
                 "steps": steps, "decision_frame": int(before[-1]) if len(before) else 0,
                 "hidden": ep.hidden, "event_steps": sorted(int(e["step"]) for e in ep.events),
             })
