@@ -62,18 +62,29 @@ def parallel_readouts(policy, batch):
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
     ("topk", dict(entry_deltas=True)),
     ("topk", dict(entry_deltas=True, memory_proprio=False)),
+    ("topk", dict(box_reader=True, box_reader_objects=("cube0", "cube1", "bin"), box_reader_stems=("cube",),
+                  box_reader_size=8)),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
     policy = HaloPolicy(tiny_config(attention=attention, **options)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
-    if policy.config.pixel_keypoints:
+    s_ = policy.config.frame_pixels(8)
+    if s_:
         B, F_ = batch[K.PROPRIO].shape[:2]
-        s_ = policy.config.pixel_size
         batch[K.PIXELS] = batch[K.QUERY_PIXELS] = torch.randint(0, 256, (B, F_, C, s_, s_, 3), dtype=torch.uint8)
     with torch.no_grad():
         parallel = parallel_readouts(policy, batch)  # (B, F, H, A)
+    if policy.box_reader is not None:  # training reads each frame once up front: the same chunks
+        with pytest.raises(ValueError, match="box reader and needs the frames"):
+            policy({k: v for k, v in batch.items() if k not in (K.PIXELS, K.QUERY_PIXELS)})
+        with torch.no_grad():
+            reads = torch.stack([policy.box_reader(batch[K.PIXELS][..., i, :, :, :], i) for i in range(C)], dim=-2)
+        read_once = {k: v for k, v in batch.items() if k not in (K.PIXELS, K.QUERY_PIXELS)}
+        with torch.no_grad():
+            torch.testing.assert_close(parallel_readouts(policy, read_once | {K.BOX_READS: reads, K.QUERY_BOX_READS: reads}),
+                                       parallel)
     b = 0  # stream the first episode step by step
     policy.reset()
     for s in range(batch[K.PROPRIO].shape[1]):

@@ -161,6 +161,36 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
             evaluate_vqa(out, data_dir=tmp_path, progress=False, split="train")
 
 
+def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questions, tmp_path):
+    """`box_reader=true`: the run takes its slots from the annotations, fits the reader before the
+    policy trains (its losses in the config), keeps it fixed through the policy's epochs and a
+    resume, and answers questions and acts in closed loop from the frames alone."""
+    import dataclasses
+
+    import torch
+
+    from halo_policy.eval.runner import evaluate
+    from halo_policy.eval.vqa import evaluate_vqa
+
+    out = tmp_path / "run"
+    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2}
+    spec = TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=options,
+                     train_overrides=FAST | {"epochs": 1, "vqa_questions": 4})
+    result = train(spec)
+    config = json.loads((out / ckpt.CONFIG).read_text())
+    assert {"target", "cover0", "cover1"} <= set(config["policy"]["box_reader_objects"])
+    assert config["policy"]["box_reader_size"] == 64 and config["box_reader"]["fit"]["edges_l1"] > 0
+    assert set(result["box_reader"]["val"]) == {"agentview", "wrist"}
+    reader = {k: v for k, v in load_file(out / ckpt.LAST).items() if k.startswith("box_reader.")}
+    assert reader and any(k.startswith("box_read_proj.") for k in load_file(out / ckpt.LAST))
+    train(dataclasses.replace(spec, resume=True, train_overrides=FAST | {"epochs": 2, "vqa_questions": 4}))
+    after = load_file(out / ckpt.LAST)
+    assert all(torch.equal(after[k], v) for k, v in reader.items())  # frozen, and not fitted again
+    assert evaluate_vqa(out, progress=False)["pairs"] > 0
+    rolled = evaluate(out, episodes=1, progress=False, max_steps=40)["episodes"]
+    assert len(rolled) == 1 and not rolled[0]["failed"]
+
+
 def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
     import shutil
 

@@ -46,6 +46,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from halo_policy.models.box_reader import shift_batch, with_coordinates
+
 KIND = "halo.probe"
 MAX_CLASSES = 10
 EVENTS = "events_so_far"
@@ -172,25 +174,12 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
             "mean_box_mae_px": round(base[1], 2), "box_wh_px": [round(float(v), 1) for v in size.mean(0)]}
 
 
-def shift_batch(x: torch.Tensor, y: torch.Tensor, shift: int,
-                gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each image of x (B, 3, H, W) moved by its own random (dx, dy) in [-shift, shift] (edges
-    replicated) and its box y (B, 4) with it: new layouts from the ones recorded."""
-    H, W = x.shape[-2:]
-    padded = torch.nn.functional.pad(x.float(), (shift,) * 4, mode="replicate")
-    d = torch.randint(-shift, shift + 1, (len(x), 2), generator=gen)
-    out = torch.stack([padded[i, :, shift - dy:shift - dy + H, shift - dx:shift - dx + W]
-                       for i, (dx, dy) in enumerate(d.tolist())])
-    inside = torch.tensor([W, H, W, H], dtype=y.dtype)  # a box moved past an edge is cut there
-    return out, (y + d.repeat(1, 2)).clamp(min=torch.zeros_like(inside), max=inside)
-
-
 def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int = 5, iters: int = 2000,
                 seed: int = 0, shift: int = 0) -> dict[str, Any]:
     """A small conv net trained from scratch on frames[i] (n_i, H, W, 3) uint8 to boxes[i] (n_i, 4) of
     episode i, every `holdout`-th episode held out: the share of boxes within IoU 0.5 on the held-out
     frames and on (up to 512 of) the training frames, and the held-out error per coordinate. With
-    `shift` > 0 each training batch is moved by up to that many pixels (:func:`shift_batch`)."""
+    `shift` > 0 each training batch is moved by up to that many pixels (`models.box_reader.shift_batch`)."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     test = np.zeros(len(frames), bool)
@@ -202,12 +191,6 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
 
     (xt, yt), (xv, yv) = stack(~test), stack(test)
     H, W = xt.shape[-2:]
-    ys, xs = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
-    coords = torch.stack([xs, ys])[None]  # where a pixel is: the box is a position, convs alone do not know it
-
-    def inputs(x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([x.float() / 255.0 - 0.5, coords.expand(len(x), -1, -1, -1)], 1)
-
     net = torch.nn.Sequential(
         torch.nn.Conv2d(5, 24, 3, 2, 1), torch.nn.GELU(), torch.nn.Conv2d(24, 32, 3, 2, 1), torch.nn.GELU(),
         torch.nn.Conv2d(32, 64, 3, 2, 1), torch.nn.GELU(), torch.nn.Flatten(),
@@ -217,14 +200,14 @@ def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int 
     for _ in range(iters):
         b = torch.randint(len(xt), (64,), generator=gen)
         x, y = shift_batch(xt[b], yt[b], shift, gen) if shift else (xt[b], yt[b])
-        loss = (net(inputs(x)) - (y - centre) / scale).abs().mean()
+        loss = (net(with_coordinates(x)) - (y - centre) / scale).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
     net.eval()
     with torch.no_grad():
-        said_v = net(inputs(xv)) * scale + centre
-        said_t = net(inputs(xt[:512])) * scale + centre
+        said_v = net(with_coordinates(xv)) * scale + centre
+        said_t = net(with_coordinates(xt[:512])) * scale + centre
 
     return {"iou50": round(box_hits(said_v, yv), 3), "train_iou50": round(box_hits(said_t, yt[:512]), 3),
             "mae_px": round(float((said_v - yv).abs().mean()), 2), "train_frames": len(xt), "test_frames": len(xv),

@@ -206,8 +206,9 @@ class ClosedLoopAgent:
             K.ACTIONS_SINCE: None if actions_since is None else
             torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
         }
-        if self.policy.config.pixel_keypoints:
-            pixels = downsample_frames(images, self.policy.config.pixel_size)
+        size = self.policy.config.frame_pixels(images.shape[1])
+        if size:
+            pixels = downsample_frames(images, size)
             batch[K.PIXELS] = torch.as_tensor(pixels, device=self.device)[None]
         if "oracle" in obs:
             batch[K.ORACLE] = torch.as_tensor(obs["oracle"], dtype=torch.float32, device=self.device)[None]

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from halo_policy.models import batch_keys as K
 from halo_policy.models.text_head import AnswerVocabulary
 
 BATCH_QUESTIONS = 64
@@ -63,8 +64,11 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     c = policy.config
     vocab = AnswerVocabulary(i for i in policy.answer_ids.tolist()[1:])
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
-    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens,
-                             pixel_size=c.pixel_size if c.pixel_keypoints else 0)
+    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens, pixel_size=c.frame_pixels(d["image_size"]))
+    if policy.box_reader is not None:  # each frame read once, as in training
+        from halo_policy.train.box_reading import attach_box_reads
+
+        attach_box_reads(policy, episodes)
     held_out = set(d[f"{split}_episodes"]) if own_data else {e.index for e in episodes}
     asked = load_vqa(vqa_file, data_dir).records
     records = [r for r in asked if r.episode in held_out]
@@ -91,7 +95,8 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
             picks = [[vqa_pick(e, r.query_frame, encode_text(r.question, c.max_text_tokens) or [0], [0], r.question)
                       for r in chunk]]
             add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride,
-                         None if e.pixels is None else [e.pixels])
+                         {K.VQA_PIXELS: [e.pixels]} if e.pixels is not None else
+                         {K.VQA_BOX_READS: [e.box_reads]} if e.box_reads is not None else None)
             with torch.no_grad():
                 said = policy.answer(batch)[0]
             for r, tokens in zip(chunk, said.tolist()):

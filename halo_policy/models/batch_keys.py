@@ -4,6 +4,7 @@ C cameras, n backbone tokens, f feature size, P proprio, A action, H horizon, L 
 FEATURES = "features"  # (B, F, C, n, f) frozen-backbone tokens per frame and camera
 PROPRIO = "proprio"  # (B, F, P) at each frame's step
 PIXELS = "pixels"  # (B, F, C, s, s, 3) uint8 downsampled frames (PolicyConfig.pixel_keypoints); closed loop (B, C, s, s, 3)
+BOX_READS = "box_reads"  # (B, F, C, R) what the frozen box reader read from each frame (PolicyConfig.box_reader)
 STRIDE_ACTIONS = "stride_actions"  # (B, F, stride, A) the actions executed after each frame
 FRAME_VALID = "frame_valid"  # (B, F) bool, False on padding
 TEXT = "text"  # (B, L) Qwen3 token ids of the instruction
@@ -11,6 +12,7 @@ TEXT_MASK = "text_mask"  # (B, L) bool
 QUERY_FEATURES = "query_features"  # (B, Q, C, n, f) the current observation of each query
 QUERY_PROPRIO = "query_proprio"  # (B, Q, P)
 QUERY_PIXELS = "query_pixels"  # (B, Q, C, s, s, 3) uint8, as PIXELS
+QUERY_BOX_READS = "query_box_reads"  # (B, Q, C, R), as BOX_READS
 QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
@@ -27,6 +29,7 @@ ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since th
 VQA_FEATURES = "vqa_features"  # (B, V, C, n, f) the observation at each question's frame
 VQA_PROPRIO = "vqa_proprio"  # (B, V, P)
 VQA_PIXELS = "vqa_pixels"  # (B, V, C, s, s, 3) uint8, as PIXELS
+VQA_BOX_READS = "vqa_box_reads"  # (B, V, C, R), as BOX_READS
 VQA_STEPS = "vqa_steps"  # (B, V) control step of each question's frame
 VQA_STRIDES = "vqa_strides"  # (B, V) = VQA_STEPS // stride
 VQA_QUESTION = "vqa_question"  # (B, V, L) Qwen3 ids of the question (in place of the instruction)

@@ -22,6 +22,7 @@ from torch import nn
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
 from halo_policy.models.attention import attention_names
+from halo_policy.models.box_reader import BoxReader
 from halo_policy.models.text_head import TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer
 
@@ -111,6 +112,17 @@ class PolicyConfig:
     # stride, through a learned projection: a task event (the burner turning red) is a change, and
     # the entry where it happens is then told apart from the ones after it, which look the same
     entry_deltas: bool = False
+    # a box reader (models/box_reader.py): a conv net on the full frames, fitted on the training
+    # episodes' annotated boxes before the policy trains (box_reader_iters steps, each frame shifted
+    # by up to box_reader_shift px), then frozen; a projection of each camera's read boxes joins that
+    # camera's embedding. The frozen token grid places 3-5 look-alike blocks no better than their mean
+    # box (docs/analysis.md). Training sets the slots: the objects, and the stems numbered by place
+    box_reader: bool = False
+    box_reader_iters: int = 1500
+    box_reader_shift: int = 8
+    box_reader_size: int = 0
+    box_reader_objects: tuple[str, ...] = ()
+    box_reader_stems: tuple[str, ...] = ()
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -139,8 +151,21 @@ class PolicyConfig:
         if self.entry_deltas and self.memory_input != "images":
             raise ValueError(f"PolicyConfig.entry_deltas needs image memory entries, not memory_input="
                              f"{self.memory_input!r}")
+        self.box_reader_objects = tuple(self.box_reader_objects)
+        self.box_reader_stems = tuple(self.box_reader_stems)
+        if self.box_reader and self.memory_input != "images":
+            raise ValueError(f"PolicyConfig.box_reader reads the frames into image memory entries, not "
+                             f"memory_input={self.memory_input!r}")
+        if self.box_reader and self.pixel_keypoints:
+            raise ValueError("PolicyConfig.box_reader and pixel_keypoints both read the frames; choose one")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+
+    def frame_pixels(self, image_size: int) -> int:
+        """The size the policy reads the frames at (0: it does not read them)."""
+        if self.pixel_keypoints:
+            return self.pixel_size
+        return image_size if self.box_reader else 0
 
     @property
     def entries_per_stride(self) -> int:
@@ -282,6 +307,10 @@ class HaloPolicy(nn.Module):
                                   n_tokens=c.n_tokens if c.token_positions else 0)
         self.keypoints = (SpatialKeypoints(c.feature_dim, d, c.n_tokens, C, c.keypoints) if c.keypoints else None)
         self.pixel_keypoints = (PixelKeypoints(d, c.pixel_size, C, c.pixel_keypoints) if c.pixel_keypoints else None)
+        self.box_reader = self.box_read_proj = None
+        if c.box_reader and c.box_reader_objects:  # before training sets the slots there is nothing to read
+            self.box_reader = BoxReader(C, c.box_reader_objects, c.box_reader_stems, c.box_reader_size).requires_grad_(False)
+            self.box_read_proj = nn.ModuleList(nn.Linear(5 * len(c.box_reader_objects), d) for _ in range(C))
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
         self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens)
@@ -341,35 +370,44 @@ class HaloPolicy(nn.Module):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
         return emb if self.config.use_time else torch.zeros_like(emb)
 
-    def _camera(self, tokens, which, pixels=None):
-        """One camera's tokens (..., n, f) (and frames (..., s, s, 3)) -> its embedding (..., d):
-        pooled content plus keypoints."""
+    def _camera(self, tokens, which, pixels=None, reads=None):
+        """One camera's tokens (..., n, f) (and frames (..., s, s, 3), or what the box reader read from
+        them (..., 5 * slots)) -> its embedding (..., d): pooled content plus keypoints."""
         emb = self.pool(tokens, which)
         if self.keypoints is not None:
             emb = emb + self.keypoints(tokens, which)
         if self.pixel_keypoints is not None:
             emb = emb + self.pixel_keypoints(pixels, which)
+        if self.box_reader is not None:
+            if reads is None:  # closed loop: read the live frame (training reads each frame once, up front)
+                with torch.no_grad():
+                    reads = self.box_reader(pixels, which)
+            emb = emb + self.box_read_proj[which](reads)
         return emb
 
-    def embed_observations(self, features, proprio, steps, pixels=None, with_proprio: bool = True):
-        """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints the
-        downsampled frames (..., C, s, s, 3) -> per-camera embeddings (..., C, d); `with_proprio`
-        False leaves the proprioception out (memory entries with memory_proprio=False)."""
-        return self._cameras(features, pixels) + self._extra(proprio, steps, with_proprio)[..., None, :]
+    def embed_observations(self, features, proprio, steps, pixels=None, with_proprio: bool = True, reads=None):
+        """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints or a box
+        reader the frames (..., C, s, s, 3) or the box reads (..., C, R) -> per-camera embeddings
+        (..., C, d); `with_proprio` False leaves the proprioception out (memory entries with
+        memory_proprio=False)."""
+        return self._cameras(features, pixels, reads) + self._extra(proprio, steps, with_proprio)[..., None, :]
 
     def _entry_change(self, cams, previous):
         """What entry_deltas adds to a frame's camera entries (..., C, d): the projected change of
         the image embeddings `cams` since `previous` (the same shape; the frame itself at the first)."""
         return self.delta_proj(cams - previous)
 
-    def _cameras(self, features, pixels=None):
+    def _cameras(self, features, pixels=None, reads=None):
         """Each camera's image embedding and entry type (..., C, d), without time or proprioception."""
         C = self.config.num_cameras
         if self.pixel_keypoints is not None and pixels is None:
             raise ValueError(f"policy {self.config.policy!r} has pixel keypoints and needs the frames "
                              f"({K.PIXELS!r}, {K.QUERY_PIXELS!r} in training, {K.PIXELS!r} in closed loop)")
-        cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :])
-                            for i in range(C)], dim=-2)
+        if self.box_reader is not None and pixels is None and reads is None:
+            raise ValueError(f"policy {self.config.policy!r} has a box reader and needs the frames ({K.PIXELS!r}) "
+                             f"or their box reads ({K.BOX_READS!r}, {K.QUERY_BOX_READS!r}, {K.VQA_BOX_READS!r})")
+        cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :],
+                                         None if reads is None else reads[..., i, :]) for i in range(C)], dim=-2)
         return cams + self.entry_type[:C]
 
     def _extra(self, proprio, steps, with_proprio: bool = True):
@@ -416,7 +454,7 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
             emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
-            cams = self._cameras(feats, batch.get(K.PIXELS))  # (B, F, C, d)
+            cams = self._cameras(feats, batch.get(K.PIXELS), batch.get(K.BOX_READS))  # (B, F, C, d)
             emb = cams + self._extra(proprio, frame_steps, c.memory_proprio)[..., None, :]
             if self.delta_proj is not None:
                 emb = emb + self._entry_change(cams, torch.cat([cams[:, :1], cams[:, :-1]], dim=1))
@@ -444,7 +482,7 @@ class HaloPolicy(nn.Module):
         B, V = batch[K.VQA_STEPS].shape
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
         obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS],
-                                      batch.get(K.VQA_PIXELS))
+                                      batch.get(K.VQA_PIXELS), reads=batch.get(K.VQA_BOX_READS))
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         question = question.view(B, V, *question.shape[1:])
         if self.frame_ref_proj is not None and K.VQA_FRAME_REFS in batch:
@@ -468,7 +506,7 @@ class HaloPolicy(nn.Module):
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, text_tokens, d)
         q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps,
-                                        batch.get(K.QUERY_PIXELS))  # (B, Q, C, d)
+                                        batch.get(K.QUERY_PIXELS), reads=batch.get(K.QUERY_BOX_READS))  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]

@@ -41,6 +41,7 @@ class EpisodeArrays:
     memory_input: np.ndarray | None = None  # (F, C, M) models/memory_inputs.py (sam2act_pp, remember)
     objects: np.ndarray | None = None  # (F, O*3) object_offsets at each frame (auxiliary object loss)
     pixels: np.ndarray | None = None  # (F, C, s, s, 3) uint8 downsampled frames (pixel keypoints)
+    box_reads: np.ndarray | None = None  # (F, C, R) float32, the frozen box reader's reads of the frames
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -228,13 +229,18 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
+    per_frame = {}  # arrays with a row per recorded frame that memory, queries and questions all read
     if with_pixels:
-        pix = np.zeros((B, Fm, *episodes[0].pixels.shape[1:]), np.uint8)
-        q_pix = np.zeros((B, Q, *episodes[0].pixels.shape[1:]), np.uint8)
+        per_frame[K.PIXELS, K.QUERY_PIXELS, K.VQA_PIXELS] = pixel_sources
+    if all(e.box_reads is not None for e in episodes):
+        per_frame[K.BOX_READS, K.QUERY_BOX_READS, K.VQA_BOX_READS] = [e.box_reads for e in episodes]
+    for (memory_key, query_key, _), arrays in per_frame.items():
+        mem = np.zeros((B, Fm, *arrays[0].shape[1:]), arrays[0].dtype)
+        at_queries = np.zeros((B, Q, *arrays[0].shape[1:]), arrays[0].dtype)
         for b, e in enumerate(episodes):
-            pix[b, :e.num_frames] = pixel_sources[b][e.memory_frames]
-            q_pix[b] = pixel_sources[b][query_frames[b]]
-        batch[K.PIXELS], batch[K.QUERY_PIXELS] = torch.from_numpy(pix), torch.from_numpy(q_pix)
+            mem[b, :e.num_frames] = arrays[b][e.memory_frames]
+            at_queries[b] = arrays[b][query_frames[b]]
+        batch[memory_key], batch[query_key] = torch.from_numpy(mem), torch.from_numpy(at_queries)
     if all(e.memory_input is not None for e in episodes):
         vec = np.zeros((B, Fm, *episodes[0].memory_input.shape[1:]), np.float32)
         for b, e in enumerate(episodes):
@@ -257,7 +263,8 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         batch[K.QUERY_OBJECTS] = torch.from_numpy(objects)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
-        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride, pixel_sources if with_pixels else None)
+        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride,
+                     {keys[2]: arrays for keys, arrays in per_frame.items()})
     return batch
 
 
@@ -272,10 +279,10 @@ def _photometric(pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return photometric(pixels, shift, factor, axes=(2, 3, 4))
 
 
-def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, pixels=None) -> None:
+def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, per_frame=None) -> None:
     """Add the questions `picks[b]` (`train.vqa_data.VQAPick` each) of every episode,
-    at their frames, from the same feature source (and `pixels[b]`, the frames, when the policy
-    reads them) as the episode's memory."""
+    at their frames, from the same feature source as the episode's memory (and `per_frame`, batch key
+    -> per-episode arrays with a row per frame: the frames or box reads, when the policy reads them)."""
     B, V = len(episodes), max(1, max(len(p) for p in picks))
     _, C, n, f = episodes[0].features.shape
     Lq = max([len(p.question) for pick in picks for p in pick] or [1])
@@ -289,12 +296,13 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
     amask = np.zeros((B, V, La), bool)
     refs = np.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, np.int64)
     qmask[..., 0] = True  # an absent question still needs one visible token
-    pix = None if pixels is None else np.zeros((B, V, *pixels[0].shape[1:]), np.uint8)
+    per_frame = per_frame or {}
+    at_questions = {key: np.zeros((B, V, *arrays[0].shape[1:]), arrays[0].dtype) for key, arrays in per_frame.items()}
     for b, (e, pick) in enumerate(zip(episodes, picks)):
         for v, (frame, q, a, named) in enumerate(pick):
             feats[b, v] = sources[b][frame]
-            if pix is not None:
-                pix[b, v] = pixels[b][frame]
+            for key, arrays in per_frame.items():
+                at_questions[key][b, v] = arrays[b][frame]
             proprio[b, v] = proprios[b][frame]
             steps[b, v] = e.frame_steps[frame]
             question[b, v, :len(q)], qmask[b, v, :len(q)] = q, True
@@ -305,5 +313,4 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
               K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask),
               K.VQA_FRAME_REFS: torch.from_numpy(refs)}
-    if pix is not None:
-        batch[K.VQA_PIXELS] = torch.from_numpy(pix)
+    batch |= {key: torch.from_numpy(a) for key, a in at_questions.items()}

@@ -200,7 +200,7 @@ def train(spec: TrainSpec) -> dict:
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
                              keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input,
                              objects=cfg.object_weight > 0,
-                             pixel_size=policy_cfg.pixel_size if policy_cfg.pixel_keypoints else 0)
+                             pixel_size=policy_cfg.frame_pixels(image_size))
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
@@ -209,6 +209,10 @@ def train(spec: TrainSpec) -> dict:
             found["memory_input_dim"] = int(episodes[0].memory_input.shape[2])
         if cfg.object_weight > 0:
             found["object_dim"] = int(episodes[0].objects.shape[1])
+        if policy_cfg.box_reader:
+            from halo_policy.train.box_reading import box_reader_slots
+
+            found |= box_reader_slots(spec.data, [e.index for e in train_eps]) | {"box_reader_size": image_size}
         policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
                                                          if k not in spec.policy_overrides})
     vocab = None
@@ -241,6 +245,20 @@ def train(spec: TrainSpec) -> dict:
         state = saved_state["loop"]
         if world > 1:
             state["rng"] = saved_state["rank_rngs"][rank]
+    box_reader = None
+    if model.box_reader is not None:  # fitted once, before the policy trains; a resumed run has it
+        from halo_policy.train.box_reading import attach_box_reads, box_read_accuracy, fit_box_reader
+
+        fit = None if spec.resume else fit_box_reader(model, spec.data, train_eps, cfg.seed,
+                                                      progress=spec.progress and rank == 0)
+        attach_box_reads(model, episodes)
+        box_reader = {"fit": fit, "val": box_read_accuracy(model, spec.data, val_eps) if val_eps else None}
+        if rank == 0:
+            losses = "as saved" if fit is None else f"centre BCE {fit['centre_bce']:.3f}, edges L1 {fit['edges_l1']:.3f}"
+            placed = ", ".join(f"{cam} {r['box_iou50']} (visibility {r['visibility']})"
+                               for cam, r in (box_reader["val"] or {}).items())
+            print(f"box reader ({losses}); boxes within IoU 0.5 on the validation episodes: {placed or 'none held out'}",
+                  flush=True)
     train_model = model
     if world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(model)
@@ -249,6 +267,7 @@ def train(spec: TrainSpec) -> dict:
         ckpt.write_config(out, {
             "policy": policy_cfg.to_dict(), "train": asdict(cfg),
             "vqa": None if spec.vqa is None else str(Path(spec.vqa).resolve()),
+            "box_reader": box_reader,
             "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
                      "preset": manifest.get("preset"), "image_size": image_size,
                      # the query offsets the policy saw in training: `halo eval --replan` checks it
@@ -319,7 +338,7 @@ def train(spec: TrainSpec) -> dict:
     return {"param_checksum": checksum, "ranks_equal": ranks_equal,"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
             "best_epoch": state["best_epoch"], "train_seconds": state["train_seconds"], "stop": stop_reason,
             "train_episodes": len(train_eps), "val_episodes": len(val_eps), "world_size": world,
-            "params": sum(p.numel() for p in model.parameters())}
+            "params": sum(p.numel() for p in model.parameters()), "box_reader": box_reader}
 
 
 def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
