@@ -40,18 +40,20 @@ def box_reader_slots(data_dir, indices) -> dict:
     return {"box_reader_objects": names, "box_reader_stems": tuple(profile_for(descs[0].task).numbered_by_place)}
 
 
+def _targets(config, data_dir, episodes) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per episode, the reader's slot boxes and visibility from its annotations (`reader_targets`)."""
+    return [reader_targets(d.boxes, d.visible, d.object_names, config.box_reader_objects, config.box_reader_stems)
+            for d in _descriptions(data_dir, [e.index for e in episodes])]
+
+
 def fit_box_reader(policy, data_dir, episodes, seed: int, progress: bool = False) -> dict:
     """Fit `policy.box_reader` on `episodes` (train/dataset.EpisodeArrays holding their frames) and
     return its final losses; it stays frozen afterwards."""
     c, reader = policy.config, policy.box_reader
-    boxes, seen = [], []
-    for d in _descriptions(data_dir, [e.index for e in episodes]):
-        b, v = reader_targets(d.boxes, d.visible, d.object_names, c.box_reader_objects, c.box_reader_stems)
-        boxes.append(b)
-        seen.append(v)
+    boxes, seen = zip(*_targets(c, data_dir, episodes))
     reader.requires_grad_(True)
     try:
-        return reader.fit([e.pixels for e in episodes], boxes, seen, c.box_reader_iters, c.box_reader_shift,
+        return reader.fit([e.pixels for e in episodes], list(boxes), list(seen), c.box_reader_iters, c.box_reader_shift,
                           seed=seed, progress=progress)
     finally:
         reader.requires_grad_(False)
@@ -73,8 +75,7 @@ def box_read_accuracy(policy, data_dir: Path, episodes) -> dict:
     from halo_policy.vqa.families import values_match
 
     c, R = policy.config, len(policy.config.box_reader_objects)
-    targets = [reader_targets(d.boxes, d.visible, d.object_names, c.box_reader_objects, c.box_reader_stems)
-               for d in _descriptions(data_dir, [e.index for e in episodes])]
+    targets = _targets(c, data_dir, episodes)
     out = {}
     for ci, camera in enumerate(CAMERAS):
         hits, called = {name: [] for name in c.box_reader_objects}, []
