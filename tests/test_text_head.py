@@ -18,7 +18,7 @@ STEPS_NAMED = 2000
 
 def test_answer_vocabulary_round_trip():
     answers = ["left", "[12, 30, 20, 41]", "frames 3-9", "N/A", "2"]
-    vocab = AnswerVocabulary.from_answers(answers, 24)
+    vocab = AnswerVocabulary.from_answers(answers)
     for a in answers:
         idx = vocab.encode(a, 24)
         assert idx[-1] == EOS and EOS not in idx[:-1]
@@ -82,7 +82,7 @@ def memory_question_batch(B, F_, g, vocab, opposite_question: bool | str = False
 def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool | str = False,
                     named_frames: bool = False, **config) -> float:
     torch.manual_seed(0)
-    vocab = AnswerVocabulary.from_answers(ANSWERS, 4)
+    vocab = AnswerVocabulary.from_answers(ANSWERS)
     policy = HaloPolicy(tiny_config(use_memory=use_memory, answer_vocab=len(vocab), max_answer_tokens=4, **config))
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
@@ -95,8 +95,8 @@ def train_and_score(use_memory: bool, steps: int = 150, opposite_question: bool 
     policy.eval()
     batch, wanted = memory_question_batch(64, 8, torch.Generator().manual_seed(99), vocab, opposite_question,
                                           named_frames)
-    answers = policy.answer(batch)  # (B, V, L)
-    said = [[vocab.decode(a) for a in per_episode] for per_episode in answers.tolist()]
+    policy.answer_ids.copy_(torch.tensor(vocab.ids))
+    said = policy.answer(batch)  # (B, V) strings
     return sum(s == ANSWERS[int(y)] for row, ys in zip(said, wanted) for s, y in zip(row, ys)) / wanted.numel()
 
 

@@ -164,16 +164,18 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
 def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questions, tmp_path):
     """`box_reader=true`: the run takes its slots from the annotations, fits the reader before the
     policy trains (its losses in the config), keeps it fixed through the policy's epochs and a
-    resume, and answers questions and acts in closed loop from the frames alone."""
+    resume, and answers questions and acts in closed loop from the frames alone. With box_copy the
+    answers' boxes are copy tokens, and the answers given are text all the same."""
     import dataclasses
 
     import torch
 
     from halo_policy.eval.runner import evaluate
     from halo_policy.eval.vqa import evaluate_vqa
+    from halo_policy.models.text_head import COPY, COPY_INDEX
 
     out = tmp_path / "run"
-    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2}
+    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2, "box_copy": True}
     spec = TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=options,
                      train_overrides=FAST | {"epochs": 1, "vqa_questions": 4})
     result = train(spec)
@@ -186,7 +188,10 @@ def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questio
     train(dataclasses.replace(spec, resume=True, train_overrides=FAST | {"epochs": 2, "vqa_questions": 4}))
     after = load_file(out / ckpt.LAST)
     assert all(torch.equal(after[k], v) for k, v in reader.items())  # frozen, and not fitted again
-    assert evaluate_vqa(out, progress=False)["pairs"] > 0
+    policy, _ = ckpt.load_policy(out)
+    assert policy.box_copy is not None and int(policy.answer_ids[COPY_INDEX]) == COPY
+    answers = evaluate_vqa(out, progress=False)["answers"]
+    assert answers and all(isinstance(a["predicted"], str) for a in answers)
     rolled = evaluate(out, episodes=1, progress=False, max_steps=40)["episodes"]
     assert len(rolled) == 1 and not rolled[0]["failed"]
 

@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from halo_policy.models import batch_keys as K
-from halo_policy.models.text_head import AnswerVocabulary
 
 BATCH_QUESTIONS = 64
 
@@ -62,7 +61,6 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
     if vqa_file is None:
         raise ValueError(f"{run_dir}/config.json names no question file; pass one")
     c = policy.config
-    vocab = AnswerVocabulary(i for i in policy.answer_ids.tolist()[1:])
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
     episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens, pixel_size=c.frame_pixels(d["image_size"]))
     if policy.box_reader is not None:  # each frame read once, as in training
@@ -99,8 +97,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
                          {K.VQA_BOX_READS: [e.box_reads]} if e.box_reads is not None else None)
             with torch.no_grad():
                 said = policy.answer(batch)[0]
-            for r, tokens in zip(chunk, said.tolist()):
-                predicted = vocab.decode(tokens)
+            for r, predicted in zip(chunk, said):
                 rows.append({"episode": r.episode, "query_frame": r.query_frame, "family": r.family,
                              "question": r.question, "answer": r.answer, "predicted": predicted,
                              "correct": answer_matches(r.answer_type, predicted, r.answer),

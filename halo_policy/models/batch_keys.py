@@ -36,5 +36,6 @@ VQA_QUESTION = "vqa_question"  # (B, V, L) Qwen3 ids of the question (in place o
 VQA_QUESTION_MASK = "vqa_question_mask"  # (B, V, L) bool
 VQA_ANSWER = "vqa_answer"  # (B, V, La) compact answer-vocabulary indices ending in EOS
 VQA_ANSWER_MASK = "vqa_answer_mask"  # (B, V, La) bool, False on padding (and for absent questions)
+VQA_COPY_BOXES = "vqa_copy_boxes"  # (B, V, La, 4) the true box of each copy token in the answer (PolicyConfig.box_copy)
 VQA_FRAME_REFS = "vqa_frame_refs"  # (B, V, R) control steps of the frames each question names, -1: none
 FRAME_REFERENCE_SLOTS = 2  # R: the questions we generate name at most two frames

@@ -28,13 +28,12 @@ PRESENT = 0.5  # a peak at least this likely is an object
 NMS_IOU = 0.3  # a weaker peak whose box overlaps a found one this much is the same object
 
 
-def _pairwise_iou(box: torch.Tensor) -> torch.Tensor:
-    """Boxes (M, m, 4) -> their IoU with each other (M, m, m)."""
-    lo = torch.maximum(box[:, :, None, :2], box[:, None, :, :2])
-    hi = torch.minimum(box[:, :, None, 2:], box[:, None, :, 2:])
+def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of boxes (..., 4) with boxes (..., 4), broadcast against each other."""
+    lo, hi = torch.maximum(a[..., :2], b[..., :2]), torch.minimum(a[..., 2:], b[..., 2:])
     inter = (hi - lo).clamp_min(0).prod(-1)
-    area = (box[..., 2:] - box[..., :2]).clamp_min(0).prod(-1)
-    return inter / (area[:, :, None] + area[:, None, :] - inter).clamp_min(1e-6)
+    area_a, area_b = ((x[..., 2:] - x[..., :2]).clamp_min(0).prod(-1) for x in (a, b))
+    return inter / (area_a + area_b - inter).clamp_min(1e-6)
 
 
 def with_coordinates(x: torch.Tensor) -> torch.Tensor:
@@ -148,7 +147,7 @@ class BoxReader(nn.Module):
             d = edges[:, k].flatten(2).gather(2, cell[:, None].expand(-1, 4, -1)).transpose(1, 2) * BOX_SCALE
             box = torch.stack([cx - d[..., 0], cy - d[..., 1], cx + d[..., 2], cy + d[..., 3]], -1)
             found = score >= PRESENT
-            overlap = _pairwise_iou(box) > NMS_IOU  # (M, m, m)
+            overlap = box_iou(box[:, :, None], box[:, None]) > NMS_IOU  # (M, m, m)
             for i in range(1, box.shape[1]):  # a peak that boxes an object already found is a duplicate
                 found[:, i] &= ~(overlap[:, i, :i] & found[:, :i]).any(1)
             # the found ones left to right (then top to bottom), the rest after them; n slots to fill

@@ -22,8 +22,9 @@ from torch import nn
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
 from halo_policy.models.attention import attention_names
+from halo_policy.models.box_copy import BoxCopy
 from halo_policy.models.box_reader import BoxReader
-from halo_policy.models.text_head import TextHead
+from halo_policy.models.text_head import COPY_INDEX, AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer
 
 # where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
@@ -123,6 +124,10 @@ class PolicyConfig:
     box_reader_size: int = 0
     box_reader_objects: tuple[str, ...] = ()
     box_reader_stems: tuple[str, ...] = ()
+    # with the box reader, the text head writes each box of an answer as one copy token, and a
+    # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
+    # boxes stayed at the blind baseline even on the training episodes (docs/vqa.md)
+    box_copy: bool = False
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -158,6 +163,8 @@ class PolicyConfig:
                              f"memory_input={self.memory_input!r}")
         if self.box_reader and self.pixel_keypoints:
             raise ValueError("PolicyConfig.box_reader and pixel_keypoints both read the frames; choose one")
+        if self.box_copy and not self.box_reader:
+            raise ValueError("PolicyConfig.box_copy copies the box reader's reads; set box_reader=true as well")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -339,6 +346,8 @@ class HaloPolicy(nn.Module):
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
+        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size)
+                         if c.box_copy and c.answer_vocab and self.box_reader is not None else None)
         self.delta_proj = nn.Linear(d, d) if c.entry_deltas else None
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
                                if c.answer_vocab and c.frame_refs else None)
@@ -529,22 +538,66 @@ class HaloPolicy(nn.Module):
             metrics["object_loss"] = float(obj.detach())
         if has_vqa:
             answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
-            ce, acc = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)
-            loss = loss + vqa_weight * ce
+            ce, acc, states = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)
             metrics |= {"vqa_ce": float(ce.detach()), "vqa_token_acc": float(acc)}
+            if self.box_copy is not None and K.VQA_COPY_BOXES in batch:
+                B, V, La = batch[K.VQA_ANSWER].shape
+                scores, boxes, seen = self._copy_pointer(batch, states.view(B, V, La, -1))
+                target, close = self.box_copy.targets(batch[K.VQA_COPY_BOXES], boxes, seen)
+                on = close & (batch[K.VQA_ANSWER] == COPY_INDEX) & batch[K.VQA_ANSWER_MASK]
+                if bool(on.any()):
+                    copy_ce = F.cross_entropy(scores[on], target[on])
+                    ce = ce + copy_ce
+                    metrics |= {"copy_ce": float(copy_ce.detach()),
+                                "copy_acc": float((scores[on].argmax(-1) == target[on]).float().mean())}
+            loss = loss + vqa_weight * ce
         return loss, metrics
 
+    def _copy_pointer(self, batch: dict, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The box copy's pointer for the text head's states (B, V, L, d) -> its scores (B, V, L, S) over
+        the reads each question may point at, their boxes in pixels (B, V, S, 4) and that mask
+        (B, V, S): the memory frames before the question's (as its retrieval sees them), then its own."""
+        c, d = self.config, self.config.d_model
+        valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
+        B, Fr = valid.shape
+        V = batch[K.VQA_STEPS].shape[1]
+        steps = (torch.arange(Fr, device=valid.device) * c.stride).expand(B, Fr)
+        keys, boxes, present = (x.flatten(1, 2) for x in self.box_copy.reads(batch[K.BOX_READS],
+                                                                                time_embedding(steps, d)))
+        keys_now, boxes_now, present_now = self.box_copy.reads(batch[K.VQA_BOX_READS],
+                                                               time_embedding(batch[K.VQA_STEPS], d))
+        per_frame = keys.shape[1] // Fr  # cameras x slots
+        before = (torch.arange(Fr, device=valid.device)[None, None] < batch[K.VQA_STRIDES][..., None]) & valid[:, None]
+        seen = torch.cat([present[:, None] & before.repeat_interleave(per_frame, -1), present_now], -1)
+        refs = batch[K.VQA_FRAME_REFS][..., 0]
+        named = time_embedding(refs.clamp_min(0), d) * (refs >= 0)[..., None]
+        scores = self.box_copy.scores(states, named, keys, keys_now, seen)
+        return scores, torch.cat([boxes[:, None].expand(B, V, -1, 4), boxes_now], 2), seen
+
     @torch.no_grad()
-    def answer(self, batch: dict) -> torch.Tensor:
-        """Greedy answers to the batch's questions -> (B, V, max_answer_tokens) compact indices
-        (`AnswerVocabulary.decode` with `answer_ids` turns them into text)."""
+    def answer(self, batch: dict) -> list[list[str]]:
+        """Greedy answers to the batch's questions, as text: (B, V) strings, a copied box where the
+        head emitted the copy token (box_copy)."""
+        from halo_policy.vqa.describe import format_box
+
         if self.text_head is None:
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
         entries, entry_valid = self._memory(batch)
         out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
                             batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
         B, V = batch[K.VQA_STEPS].shape
-        return self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
+        tokens, states = self.text_head.greedy(out.flatten(0, 1))
+        tokens = tokens.view(B, V, -1)
+        picked = None
+        if self.box_copy is not None:
+            scores, boxes, _ = self._copy_pointer(batch, states.view(B, V, *states.shape[1:]))
+            at = scores.argmax(-1)  # (B, V, L)
+            picked = boxes.gather(2, at[..., None].expand(*at.shape, 4)).round().long().tolist()
+        vocab = AnswerVocabulary.from_ids(self.answer_ids.tolist())
+        return [[vocab.decode(tokens[b, v].tolist(),
+                              [format_box(picked[b][v][i]) for i in torch.nonzero(tokens[b, v] == COPY_INDEX).flatten().tolist()]
+                              if picked is not None else ())
+                 for v in range(V)] for b in range(B)]
 
     # --- closed loop -------------------------------------------------------------------------------
     def reset(self) -> None:

@@ -21,6 +21,7 @@ from halo_policy.data.store import DatasetStore
 from halo_policy.envs.base import CAMERAS
 from halo_policy.models import batch_keys as K
 from halo_policy.models.text import encode_text
+from halo_policy.models.text_head import COPY_INDEX
 
 
 @dataclass
@@ -295,22 +296,25 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
     answer = np.zeros((B, V, La), np.int64)
     amask = np.zeros((B, V, La), bool)
     refs = np.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, np.int64)
+    copy_boxes = np.zeros((B, V, La, 4), np.float32)
     qmask[..., 0] = True  # an absent question still needs one visible token
     per_frame = per_frame or {}
     at_questions = {key: np.zeros((B, V, *arrays[0].shape[1:]), arrays[0].dtype) for key, arrays in per_frame.items()}
     for b, (e, pick) in enumerate(zip(episodes, picks)):
-        for v, (frame, q, a, named) in enumerate(pick):
-            feats[b, v] = sources[b][frame]
+        for v, p in enumerate(pick):
+            feats[b, v] = sources[b][p.frame]
             for key, arrays in per_frame.items():
-                at_questions[key][b, v] = arrays[b][frame]
-            proprio[b, v] = proprios[b][frame]
-            steps[b, v] = e.frame_steps[frame]
-            question[b, v, :len(q)], qmask[b, v, :len(q)] = q, True
-            answer[b, v, :len(a)], amask[b, v, :len(a)] = a, True
-            refs[b, v] = named
+                at_questions[key][b, v] = arrays[b][p.frame]
+            proprio[b, v] = proprios[b][p.frame]
+            steps[b, v] = e.frame_steps[p.frame]
+            question[b, v, :len(p.question)], qmask[b, v, :len(p.question)] = p.question, True
+            answer[b, v, :len(p.answer)], amask[b, v, :len(p.answer)] = p.answer, True
+            refs[b, v] = p.frame_refs
+            if len(p.copy_boxes):  # the copy tokens, in order, and the boxes they stand for
+                copy_boxes[b, v, np.flatnonzero(p.answer == COPY_INDEX)] = p.copy_boxes
     batch |= {K.VQA_FEATURES: torch.from_numpy(feats), K.VQA_PROPRIO: torch.from_numpy(proprio),
               K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
               K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask),
-              K.VQA_FRAME_REFS: torch.from_numpy(refs)}
+              K.VQA_FRAME_REFS: torch.from_numpy(refs), K.VQA_COPY_BOXES: torch.from_numpy(copy_boxes)}
     batch |= {key: torch.from_numpy(a) for key, a in at_questions.items()}

@@ -219,7 +219,8 @@ def train(spec: TrainSpec) -> dict:
     if spec.vqa is not None:
         from halo_policy.train.vqa_data import attach_vqa
 
-        vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens)
+        vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens,
+                                          copy=policy_cfg.box_copy)
         if not spec.resume:
             policy_cfg = dataclasses.replace(policy_cfg, answer_vocab=len(vocab), max_answer_tokens=answer_tokens)
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from halo_policy.models.batch_keys import FRAME_REFERENCE_SLOTS
 from halo_policy.models.text import encode_text
-from halo_policy.models.text_head import AnswerVocabulary
+from halo_policy.models.text_head import BOX_TEXT, AnswerVocabulary
 
 
 # how a question names a recorded frame: "in frame 7", "by frame 13", "frames 3-9"
@@ -27,6 +27,7 @@ class VQAPick(NamedTuple):
     question: np.ndarray  # its Qwen3 ids
     answer: np.ndarray  # compact answer-vocabulary indices ending in EOS
     frame_refs: np.ndarray  # (FRAME_REFERENCE_SLOTS,) control steps of the frames it names, -1: none
+    copy_boxes: np.ndarray = np.zeros((0, 4), np.float32)  # (n, 4) the answer's boxes, one per copy token
 
 
 def frame_reference_steps(question: str, frame_steps) -> np.ndarray:
@@ -42,23 +43,26 @@ def frame_reference_steps(question: str, frame_steps) -> np.ndarray:
     return out
 
 
-def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str) -> VQAPick:
+def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str, copy_boxes=None) -> VQAPick:
     """One pair as training and `halo eval-vqa` ask it, with the steps of the frames it names."""
     return VQAPick(frame, np.asarray(question_ids, np.int64), np.asarray(answer_ids, np.int64),
-                   frame_reference_steps(question, episode.frame_steps))
+                   frame_reference_steps(question, episode.frame_steps),
+                   np.asarray(copy_boxes if copy_boxes is not None else np.zeros((0, 4)), np.float32).reshape(-1, 4))
 
 
-def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int) -> tuple[AnswerVocabulary, int]:
-    """Fill `episodes[i].vqa` from the question file. Returns the answer vocabulary and the decoder
-    length that holds the longest answer plus its end token (the text head is sized by the file).
+def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int,
+               copy: bool = False) -> tuple[AnswerVocabulary, int]:
+    """Fill `episodes[i].vqa` from the question file. Returns the answer vocabulary (with `copy`, its
+    boxes are copy tokens: PolicyConfig.box_copy) and the decoder length that holds the longest
+    answer plus its end token (the text head is sized by the file).
     Raises a ValueError (naming the file) for a file made from another dataset, one with no pair
     for any training episode, or a pair whose frame is outside its episode."""
     from halo_policy.vqa.io import load_vqa
 
     data = load_vqa(vqa_file, data_dir)
-    answers = {r.answer: encode_text(r.answer, 10_000) for r in data.records}
-    vocab = AnswerVocabulary(i for ids in answers.values() for i in ids)
-    answer_tokens = 1 + max(len(ids) for ids in answers.values())
+    vocab = AnswerVocabulary.from_answers({r.answer for r in data.records}, copy)
+    answers = {a: vocab.encode(a, 10_000) for a in {r.answer for r in data.records}}
+    answer_tokens = max(len(ids) for ids in answers.values())
     by_episode = data.by_episode()
     questions: dict[str, np.ndarray] = {}
     for e in episodes:
@@ -69,8 +73,8 @@ def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: in
                                  f"frame {r.query_frame}")
             if r.question not in questions:
                 questions[r.question] = np.asarray(encode_text(r.question, max_text_tokens) or [0], np.int64)
-            answer = vocab.encode(r.answer, answer_tokens)
-            e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], answer, r.question))
+            boxes = [[int(v) for v in m.group(0)[1:-1].split(",")] for m in BOX_TEXT.finditer(r.answer)] if copy else None
+            e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], answers[r.answer], r.question, boxes))
     if not any(e.vqa for e in train_episodes):
         raise ValueError(f"{vqa_file}: no kept question for any training episode of {data_dir}")
     return vocab, answer_tokens

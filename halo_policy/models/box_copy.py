@@ -1,0 +1,65 @@
+"""Box copy (`PolicyConfig.box_copy`): the text head writes a box by pointing at one its memory read.
+
+With a box reader (models/box_reader.py) the policy has, for every frame it saw, camera and slot, a
+read box; the reader places StoreNObjects' agent-view blocks in 0.95 of new frames. Yet the text head,
+writing those boxes out as digits, stayed at the blind baseline, even on its training episodes
+(docs/vqa.md): copying a past entry's coordinates to within a pixel through attention and an output
+layer is not what it learns. So a copy token in the answer vocabulary stands for a whole box, and
+where the head emits it a pointer picks the read to copy: the head's state, with the time code of the
+frame the question names, scored against a key made of each read's frame time code, camera, slot and
+box. Training points at the visible read that best matches the true box (IoU >= 0.5; where none does,
+that copy has no pointer loss).
+
+The pointer sees the reads of every memory frame before the question's (and of its current frame),
+not only the entries the top-k retrieval picks: it costs one dot product per read.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from halo_policy.models.box_reader import box_iou
+from halo_policy.vqa.families import BOX_IOU
+
+UNSEEN = -1e9  # the score of a read a question may not point at
+
+
+class BoxCopy(nn.Module):
+    def __init__(self, d: int, num_cameras: int, slots: int, image_size: int):
+        super().__init__()
+        self.slots, self.size = slots, image_size
+        self.time = nn.Linear(d, d)
+        self.camera = nn.Parameter(torch.randn(num_cameras, d) * 0.02)
+        self.slot = nn.Parameter(torch.randn(slots, d) * 0.02)
+        self.box = nn.Linear(4, d)
+        self.query = nn.Linear(d, d)
+        self.named = nn.Linear(d, d)
+
+    def reads(self, reads: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Box reads (..., C, 5 * slots) of frames with time codes (..., d) -> per read (C * slots of
+        them per frame) its key (..., C * slots, d), box in pixels (..., C * slots, 4) and whether the
+        reader found an object there (..., C * slots)."""
+        R = self.slots
+        unit = reads[..., :4 * R].unflatten(-1, (R, 4))  # (..., C, R, 4), the box over the image size
+        key = self.time(codes)[..., None, None, :] + self.camera[:, None] + self.slot + self.box(unit)
+        return key.flatten(-3, -2), (unit * self.size).flatten(-3, -2), (reads[..., 4 * R:] >= 0.5).flatten(-2)
+
+    def scores(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor,
+               keys_now: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """The text head's states (B, V, L, d), the time codes of the frames the questions name (B, V, d),
+        the memory's read keys (B, Sm, d), each question's current frame's (B, V, Sn, d), and which reads
+        each question may point at (B, V, Sm + Sn) -> scores (B, V, L, Sm + Sn)."""
+        q = (self.query(states) + self.named(named)[:, :, None]) / math.sqrt(states.shape[-1])
+        s = torch.cat([torch.einsum("bvld,bsd->bvls", q, keys), torch.einsum("bvld,bvsd->bvls", q, keys_now)], -1)
+        return s.masked_fill(~seen[:, :, None], UNSEEN)
+
+    @staticmethod
+    def targets(true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """True boxes (B, V, L, 4) and the reads' (B, V, S, 4) -> per position the read that overlaps the
+        true box most (B, V, L), and whether it overlaps it enough to count as the same box (B, V, L)."""
+        iou = box_iou(true_boxes[:, :, :, None], boxes[:, :, None]) * seen[:, :, None]  # (B, V, L, S)
+        best, index = iou.max(-1)
+        return index, best >= BOX_IOU

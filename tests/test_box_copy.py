@@ -1,0 +1,94 @@
+"""Box copy (models/box_copy.py): answers' boxes as copy tokens, and a pointer that learns which memory
+read a question asks for."""
+
+from __future__ import annotations
+
+import torch
+
+from halo_policy.models import batch_keys as K
+from halo_policy.models.policy import HaloPolicy
+from halo_policy.models.text_head import COPY_INDEX, EOS, AnswerVocabulary
+from halo_policy.vqa.families import answer_matches
+from tests.test_policy import A, C, FEAT, N_TOK, P, STRIDE, tiny_config
+
+SLOTS, SIZE = 3, 64
+
+
+def test_a_copy_vocabulary_writes_each_box_as_one_token_and_decodes_the_copies_back():
+    answers = ["[24, 38, 30, 45], [43, 28, 48, 33]", "[1, 2, 3, 4]", "N/A", "2"]
+    vocab = AnswerVocabulary.from_answers(answers, copy=True)
+    idx = vocab.encode(answers[0], 8)
+    assert idx[0] == COPY_INDEX and idx[-2] == COPY_INDEX and idx[-1] == EOS and len(idx) <= 5
+    assert vocab.decode(idx, ["[24, 38, 30, 45]", "[43, 28, 48, 33]"]) == answers[0]
+    assert vocab.decode(vocab.encode("N/A", 8)) == "N/A"
+    assert AnswerVocabulary.from_ids(vocab.ids).ids == vocab.ids
+    plain = AnswerVocabulary.from_answers(answers)  # digits, as without box_copy
+    assert plain.copy_index is None and plain.decode(plain.encode(answers[1], 16)) == answers[1]
+
+
+def copy_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVocabulary):
+    """Every frame holds random read boxes per camera and slot; each question, asked at the last frame
+    in words that name the camera and slot, names the frame it asks about through its frame reference.
+    The answer is that read's box: only a pointer to the right frame, camera and slot gets it."""
+    V = 2
+    lo = torch.randint(0, SIZE - 12, (B, F_, C, SLOTS, 2), generator=g).float()
+    boxes = torch.cat([lo, lo + torch.randint(4, 12, (B, F_, C, SLOTS, 2), generator=g)], -1)
+    reads = torch.cat([(boxes / SIZE).flatten(-2), torch.ones(B, F_, C, SLOTS)], -1)  # (B, F, C, 5 * SLOTS)
+    named = torch.randint(0, F_ - 1, (B, V), generator=g)
+    cam, slot = torch.randint(0, C, (B, V), generator=g), torch.randint(0, SLOTS, (B, V), generator=g)
+    truth = boxes[torch.arange(B)[:, None], named, cam, slot]  # (B, V, 4)
+    answer = torch.tensor(vocab.encode("[1, 2, 3, 4]", 4)).expand(B, V, -1).clone()
+    copy_boxes = torch.zeros(B, V, answer.shape[-1], 4)
+    copy_boxes[:, :, 0] = truth
+    question = torch.stack([torch.full((B, V), 7), 10 + cam, 20 + slot, torch.full((B, V), 7)], -1)
+    feats, proprio = torch.randn(B, F_, C, N_TOK, FEAT, generator=g) * 0.1, torch.zeros(B, F_, P)
+    last = torch.full((B, V), F_ - 1)
+    refs = torch.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, dtype=torch.long)
+    refs[..., 0] = named * STRIDE
+    batch = {
+        K.FEATURES: feats, K.PROPRIO: proprio, K.STRIDE_ACTIONS: torch.zeros(B, F_, STRIDE, A),
+        K.FRAME_VALID: torch.ones(B, F_, dtype=torch.bool), K.BOX_READS: reads,
+        K.TEXT: torch.ones(B, 3, dtype=torch.long), K.TEXT_MASK: torch.ones(B, 3, dtype=torch.bool),
+        K.QUERY_FEATURES: feats[:, :1], K.QUERY_PROPRIO: proprio[:, :1], K.QUERY_BOX_READS: reads[:, :1],
+        K.QUERY_STEPS: torch.zeros(B, 1, dtype=torch.long), K.QUERY_STRIDES: torch.zeros(B, 1, dtype=torch.long),
+        K.TARGET_ACTIONS: torch.zeros(B, 1, 8, A), K.TARGET_MASK: torch.ones(B, 1, 8, dtype=torch.bool),
+        K.VQA_FEATURES: feats[:, -1:].expand(B, V, -1, -1, -1), K.VQA_PROPRIO: proprio[:, -1:].expand(B, V, -1),
+        K.VQA_BOX_READS: reads[:, -1:].expand(B, V, -1, -1),
+        K.VQA_STEPS: last * STRIDE, K.VQA_STRIDES: last, K.VQA_FRAME_REFS: refs,
+        K.VQA_QUESTION: question, K.VQA_QUESTION_MASK: torch.ones(B, V, 4, dtype=torch.bool),
+        K.VQA_ANSWER: answer, K.VQA_ANSWER_MASK: torch.ones_like(answer, dtype=torch.bool),
+        K.VQA_COPY_BOXES: copy_boxes,
+    }
+    return batch, truth
+
+
+def score(policy, vocab) -> float:
+    policy.eval()
+    batch, truth = copy_question_batch(64, 8, torch.Generator().manual_seed(99), vocab)
+    said = policy.answer(batch)
+    truth_text = [[vocab.decode([COPY_INDEX], ["[" + ", ".join(str(int(v)) for v in box) + "]"]) for box in row]
+                  for row in truth.tolist()]
+    return sum(answer_matches("box", s, t) for rs, rt in zip(said, truth_text) for s, t in zip(rs, rt)) / truth[..., 0].numel()
+
+
+def test_the_pointer_learns_which_frame_camera_and_slot_a_question_asks_for():
+    torch.manual_seed(0)
+    vocab = AnswerVocabulary.from_answers(["[1, 2, 3, 4]", "N/A"], copy=True)
+    policy = HaloPolicy(tiny_config(answer_vocab=len(vocab), max_answer_tokens=4, box_reader=True, box_copy=True,
+                                    box_reader_objects=("cube0", "cube1", "bin"), box_reader_stems=("cube",),
+                                    box_reader_size=SIZE))
+    policy.answer_ids.copy_(torch.tensor(vocab.ids))
+    untrained = score(policy, vocab)
+    policy.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(300):
+        batch, _ = copy_question_batch(16, 8, g, vocab)
+        loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert "copy_acc" in metrics
+    trained = score(policy, vocab)
+    assert untrained <= 0.1, untrained  # 7 frames x 2 cameras x 3 slots to choose from
+    assert trained >= 0.9, trained
