@@ -429,7 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--policy", default="halo")
     t.add_argument("--preset", default="quick", choices=PRESETS)
     t.add_argument("--out", required=True)
-    t.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped, with its saved "
+                   "settings (--max-minutes may raise its time budget)")
     t.add_argument("--epochs", type=int)
     t.add_argument("--max-minutes", type=float)
     t.add_argument("--batch-size", type=int)

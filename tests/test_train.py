@@ -85,6 +85,18 @@ def test_resume_continues_exactly(data, tmp_path, monkeypatch):
         assert (a[key] == b[key]).all(), key
 
 
+def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_path):
+    spec = TrainSpec(data=data, out=tmp_path / "run", progress=False, policy_overrides=TINY,
+                     train_overrides=FAST | {"epochs": 3, "max_minutes": 1e-6})
+    assert train(spec)["stop"] == "time_budget"
+    import dataclasses
+
+    resumed = train(dataclasses.replace(spec, resume=True, train_overrides={"max_minutes": 30.0, "lr": 1.0}))
+    assert resumed["stop"] == "epochs" and resumed["epochs"] == 3
+    saved = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())["train"]
+    assert saved["max_minutes"] == 30.0 and saved["lr"] == TRAIN_PRESETS["quick"].lr  # the rest as it was
+
+
 def test_existing_run_is_not_overwritten(data, tmp_path):
     run(data, tmp_path / "run", epochs=1)
     with pytest.raises(ValueError, match="--resume"):

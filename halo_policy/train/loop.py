@@ -154,6 +154,9 @@ def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
     return float(np.mean(losses)) if losses else float("nan")
 
 
+RESUME_OVERRIDES = ("max_minutes",)  # training settings a resumed run takes from the command line
+
+
 def train(spec: TrainSpec) -> dict:
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.policy import HaloPolicy
@@ -166,7 +169,11 @@ def train(spec: TrainSpec) -> dict:
     out = Path(spec.out)
     if spec.resume:
         saved = ckpt.read_config(out)
-        cfg = TrainConfig(**saved["train"])
+        # the run goes on as it was configured; only its time budget may be raised (a run stopped by
+        # `max_minutes` then continues toward its epochs, on the same schedule)
+        cfg = TrainConfig(**(saved["train"] | {k: v for k, v in spec.train_overrides.items() if k in RESUME_OVERRIDES}))
+        if rank == 0 and asdict(cfg) != saved["train"]:
+            ckpt.write_config(out, saved | {"train": asdict(cfg)})
         policy_cfg_dict = saved["policy"]
         if saved.get("vqa") and spec.vqa is None:
             spec = dataclasses.replace(spec, vqa=Path(saved["vqa"]))
