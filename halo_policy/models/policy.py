@@ -594,10 +594,15 @@ class HaloPolicy(nn.Module):
             at = scores.argmax(-1)  # (B, V, L)
             picked = boxes.gather(2, at[..., None].expand(*at.shape, 4)).round().long().tolist()
         vocab = AnswerVocabulary.from_ids(self.answer_ids.tolist())
-        return [[vocab.decode(tokens[b, v].tolist(),
-                              [format_box(picked[b][v][i]) for i in torch.nonzero(tokens[b, v] == COPY_INDEX).flatten().tolist()]
-                              if picked is not None else ())
-                 for v in range(V)] for b in range(B)]
+        texts = []
+        for b in range(B):
+            row = []
+            for v in range(V):
+                said = tokens[b, v].tolist()
+                copies = [format_box(picked[b][v][i]) for i, t in enumerate(said) if t == COPY_INDEX] if picked else ()
+                row.append(vocab.decode(said, copies))
+            texts.append(row)
+        return texts
 
     # --- closed loop -------------------------------------------------------------------------------
     def reset(self) -> None:
