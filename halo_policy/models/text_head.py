@@ -94,6 +94,11 @@ class AnswerVocabulary:
         return "".join(text) + qwen3_tokenizer().decode(ids)
 
 
+def copied_boxes(answer: str) -> list[list[int]]:
+    """The boxes of `answer`, in order: what its copy tokens stand for (the same BOX_TEXT as `encode`)."""
+    return [[int(v) for v in m.group(0)[1:-1].split(",")] for m in BOX_TEXT.finditer(answer)]
+
+
 def _pieces(answer: str, copy: bool) -> list[str | None]:
     """An answer split into its text and (with `copy`) its boxes, None standing for each box."""
     if not copy:

@@ -15,7 +15,7 @@ import numpy as np
 
 from halo_policy.models.batch_keys import FRAME_REFERENCE_SLOTS
 from halo_policy.models.text import encode_text
-from halo_policy.models.text_head import BOX_TEXT, AnswerVocabulary
+from halo_policy.models.text_head import AnswerVocabulary, copied_boxes
 
 
 # how a question names a recorded frame: "in frame 7", "by frame 13", "frames 3-9"
@@ -47,7 +47,7 @@ def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str, copy_
     """One pair as training and `halo eval-vqa` ask it, with the steps of the frames it names."""
     return VQAPick(frame, np.asarray(question_ids, np.int64), np.asarray(answer_ids, np.int64),
                    frame_reference_steps(question, episode.frame_steps),
-                   np.asarray(copy_boxes if copy_boxes is not None else np.zeros((0, 4)), np.float32).reshape(-1, 4))
+                   np.asarray([] if copy_boxes is None else copy_boxes, np.float32).reshape(-1, 4))
 
 
 def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int,
@@ -73,7 +73,7 @@ def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: in
                                  f"frame {r.query_frame}")
             if r.question not in questions:
                 questions[r.question] = np.asarray(encode_text(r.question, max_text_tokens) or [0], np.int64)
-            boxes = [[int(v) for v in m.group(0)[1:-1].split(",")] for m in BOX_TEXT.finditer(r.answer)] if copy else None
+            boxes = copied_boxes(r.answer) if copy else None
             e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], answers[r.answer], r.question, boxes))
     if not any(e.vqa for e in train_episodes):
         raise ValueError(f"{vqa_file}: no kept question for any training episode of {data_dir}")
