@@ -91,7 +91,8 @@ def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_pa
     assert train(spec)["stop"] == "time_budget"
     import dataclasses
 
-    resumed = train(dataclasses.replace(spec, resume=True, train_overrides={"max_minutes": 30.0, "lr": 1.0}))
+    with pytest.warns(UserWarning, match="ignores lr=1.0"):  # said, not silently dropped
+        resumed = train(dataclasses.replace(spec, resume=True, train_overrides={"max_minutes": 30.0, "lr": 1.0}))
     assert resumed["stop"] == "epochs" and resumed["epochs"] == 3
     saved = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())["train"]
     assert saved["max_minutes"] == 30.0 and saved["lr"] == TRAIN_PRESETS["quick"].lr  # the rest as it was

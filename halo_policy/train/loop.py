@@ -15,6 +15,7 @@ import dataclasses
 import math
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -157,6 +158,14 @@ def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
 RESUME_OVERRIDES = ("max_minutes",)  # training settings a resumed run takes from the command line
 
 
+def resume_ignores(saved: dict, spec: TrainSpec) -> list[str]:
+    """The settings on the command line that differ from a saved run's and that --resume will not take."""
+    train = [f"{k}={v}" for k, v in spec.train_overrides.items()
+             if k not in RESUME_OVERRIDES and saved["train"].get(k) != v]
+    policy = [f"policy option {k}={v}" for k, v in spec.policy_overrides.items() if saved["policy"].get(k) != v]
+    return train + policy
+
+
 def train(spec: TrainSpec) -> dict:
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.policy import HaloPolicy
@@ -174,6 +183,11 @@ def train(spec: TrainSpec) -> dict:
         cfg = TrainConfig(**(saved["train"] | {k: v for k, v in spec.train_overrides.items() if k in RESUME_OVERRIDES}))
         if rank == 0 and asdict(cfg) != saved["train"]:
             ckpt.write_config(out, saved | {"train": asdict(cfg)})
+        ignored = resume_ignores(saved, spec)
+        if ignored and rank == 0:
+            warnings.warn(f"--resume continues {out} with its saved settings and ignores {', '.join(ignored)}; only "
+                          + ", ".join("--" + k.replace("_", "-") for k in RESUME_OVERRIDES) + " may change",
+                          stacklevel=2)
         policy_cfg_dict = saved["policy"]
         if saved.get("vqa") and spec.vqa is None:
             spec = dataclasses.replace(spec, vqa=Path(saved["vqa"]))
