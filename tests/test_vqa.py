@@ -132,6 +132,10 @@ def check_pair(ep: dict, rec: VQARecord, min_pixels: int) -> None:
             m = re.fullmatch(r"(.*?)(?: x(\d+))?", part)
             stated += [m.group(1)] * int(m.group(2) or 1)
         assert stated == [_words(n) for n in names]
+    elif kind == "event_by":
+        steps = [e["step"] for e in ep["events"] if e["name"] == spec["events"][0]]
+        assert answer == ("yes" if steps and steps[0] <= ep["steps"][s] else "no")
+        assert steps and steps[0] < rec.query_step, "kept, so the event must come before the query frame"
     elif kind in ("event_time", "phase"):
         a, b = (_ints(answer) * 2)[:2]
         assert [a, b] == _expected_frames(ep, spec)

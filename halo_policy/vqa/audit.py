@@ -21,9 +21,9 @@ correct        the answer agrees with the truth
 
 Matching rules (written here, not taken from :mod:`~halo_policy.vqa.families`): counts exact; a box
 IoU >= 0.5 (all boxes of a kind: as a set, one to one); time frames within one frame at each end;
-task events as a multiset (order ignored); left/right and above/below by box centres (within 3 pixels
-either word is accepted); nearest by centre distance (within 2 pixels of the runner-up either is
-accepted). A question naming no camera is answered for any camera (counts: objects seen by either).
+task events as a multiset (order ignored); whether an event had happened by a frame as yes or no;
+left/right and above/below by box centres (within 3 pixels either word is accepted); nearest by centre
+distance (within 2 pixels of the runner-up either is accepted). A question naming no camera is answered for any camera (counts: objects seen by either).
 Words come from the task profile (:mod:`~halo_policy.vqa.tasks`): object and event names, what is
 counted, the phases; everything else is read from the episode file.
 """
@@ -49,7 +49,7 @@ VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "halluc
 KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting",
                "elapsed": "counting",
                "box": "location", "boxes": "location",
-               "events_so_far": "events", "event_time": "time_frame", "phase": "time_frame",
+               "events_so_far": "events", "event_by": "events", "event_time": "time_frame", "phase": "time_frame",
                "left_right": "relation", "above_below": "relation", "nearest": "relation"}
 IOU = 0.5
 FRAME_SLACK = 1  # a stated time frame may be off by this many frames at each end
@@ -343,6 +343,8 @@ class Auditor:
             return "above_below"
         if re.search(r"\b(left|right)\b", q):
             return "left_right"
+        if re.match(r"\s*(?:(?:by|up to|until) frame \d+, )?did\b", q):  # "by frame 5, did the stove turn on?"
+            return "event_by"
         if re.search(r"how many|\bcount\b|number of", q):
             return "count"
         if re.search(r"\bwhere\b|location|bounding box|\bbbox|position|coordinates", q):
@@ -417,6 +419,8 @@ class Auditor:
             return self._location(q, a, s, is_na)
         if kind == "frames":
             return self._frames(q, a, t, is_na)
+        if kind == "event_by":
+            return self._event_by(q, a, s, is_na)
         # events so far, up to frame s
         truth = [e for e, _ in gt.events_by(s)]
         truth_text = ", ".join(event_words(e) for e in truth) or "N/A"
@@ -588,6 +592,18 @@ class Auditor:
 
         ok = not floats and len(nums) % 4 == 0 and any(same(stated, bs) for bs in options)
         return "boxes", truth_text, ok, "every box IoU >= 0.5" if ok else "boxes off, missing or extra"
+
+    def _event_by(self, q, a, s, is_na):
+        """Yes or no: whether the task event the question names had happened by frame s."""
+        name, _ = self.vocab.match_event(q)
+        if name is None:
+            raise _Unanswerable("names no task event", "event_by")
+        truth_text = "yes" if any(e == name for e, _ in self.gt.events_by(s)) else "no"
+        stated = a.strip(" .!").lower()
+        if is_na or stated not in ("yes", "no"):
+            return "event_by", truth_text, False, "" if is_na else "not a yes or no"
+        ok = stated == truth_text
+        return "event_by", truth_text, ok, f"the event log {'agrees' if ok else 'disagrees'} by frame {s}"
 
     def _frames(self, q, a, t, is_na):
         gt = self.gt

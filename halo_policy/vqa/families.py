@@ -18,6 +18,7 @@ counting       visible_count: objects of a kind seen by a camera in frame s    c
 location       box: one object's box in frame s and camera c                   box
                boxes: the boxes of every object of a kind, left to right       boxes
 events         events_so_far: the task events up to frame s                    events
+               event_by: whether an event had happened by frame s              yes/no
 time_frame     event_time: the frames around an event (asked at frame t)       frames
                phase: the frames an interval between two events lasted so far  frames
 relation       left_right / above_below: two objects in frame s, camera c      relation
@@ -38,10 +39,11 @@ FAMILIES = ("counting", "location", "events", "time_frame", "relation")
 ANSWER_TYPES = {
     "visible_count": "count", "event_count": "count", "phase_length": "count", "elapsed": "count",
     "box": "box", "boxes": "boxes",
-    "events_so_far": "events", "event_time": "frames", "phase": "frames",
+    "events_so_far": "events", "event_by": "yesno", "event_time": "frames", "phase": "frames",
     "left_right": "relation", "above_below": "relation", "nearest": "object",
 }
-EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_time", "phase", "phase_length", "elapsed"})
+EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_by", "event_time", "phase", "phase_length",
+                         "elapsed"})
 NA = "N/A"
 BOX_IOU = 0.5  # a predicted box matches when its IoU with the true one is at least this
 RELATION_MARGIN = 3  # pixels between box centres for left/right or above/below to be asked
@@ -59,7 +61,7 @@ class Question:
     frame: int
     camera: str | None = None
     objects: tuple[str, ...] = ()  # the objects asked about (for boxes: the kind's members)
-    events: tuple[str, ...] = ()  # counted events; (start, end) of a phase; the event of event_time
+    events: tuple[str, ...] = ()  # counted events; (start, end) of a phase; the event of event_time, event_by
     occurrence: int = 0  # event_time: which occurrence of ``events[0]`` (0 = first)
 
     @property
@@ -101,6 +103,8 @@ def truth(desc: EpisodeDescription, q: Question, frame: int | None = None) -> An
         return sorted(boxes, key=_centre) or None
     if k == "events_so_far":
         return [e.name for e in desc.events_until(s)] or None
+    if k == "event_by":  # a "no" is an answer too: the episode's timing is what is asked
+        return "yes" if any(e.name == q.events[0] for e in desc.events_until(s)) else "no"
     if k == "event_time":
         step = _occurrence_step(desc, q.events[0], q.occurrence)
         if step is None or step > desc.step(s):
@@ -154,6 +158,9 @@ def memory_dependence(desc: EpisodeDescription, q: Question, query_frame: int) -
             return 0
         if q.answer_type == "frames":
             return 2 if value[0] < query_frame else 0
+        if value == "no":  # not yet by frame s: memory tells it only if the event came before the query frame
+            first = _occurrence_step(desc, q.events[0], 0)
+            return 2 if first is not None and first <= desc.step(query_frame) - 1 else 0
         before = min(desc.step(q.frame), desc.step(query_frame) - 1)
         used = [e for e in desc.events if e.step <= before and (q.kind == "events_so_far" or e.name in q.events)]
         return 2 if used else 0

@@ -46,6 +46,7 @@ PHRASES: dict[str, tuple[str, ...]] = {
     "events_so_far": ("Which task events had happened up to frame {s}?",
                       "Describe the task events up until frame {s}.",
                       "What had happened in the task by frame {s}?"),
+    "event_by": ("By frame {s}, did {clause} yet?", "Did {clause} by frame {s}?", "Up to frame {s}, did {clause}?"),
     "event_time": ("When did {clause}?", "In which frames did {clause}?", "Between which frames did {clause}?"),
     "phase": ("During which frames {clause}, up to frame {s}?", "Up to frame {s}, in which frames {clause}?"),
     "left_right": ("In frame {s}, was the {a} to the left or to the right of the {b} in the {cam} camera?",
@@ -87,6 +88,7 @@ class _Sampler:
         self.phases = [p for p in profile.phases if p.start in present]
         self.counted = list(profile.counted.values())
         self.elapsed = [e for e in profile.elapsed if e in present]
+        self.event_names = sorted(present)
         # (camera, object) -> the frames it is visible in, ascending (location questions aim at those)
         self.seen = {(c, o): np.flatnonzero(desc.visible[:, ci, oi]).tolist()
                      for ci, c in enumerate(desc.cameras) for oi, o in enumerate(desc.object_names)}
@@ -132,7 +134,13 @@ class _Sampler:
         return Question("location", "box", s, cam, (name,))
 
     def _events(self, t: int) -> Question | None:
-        return Question("events", "events_so_far", self._frame_upto(t)) if self.desc.events else None
+        if not self.desc.events:
+            return None
+        # half ask about one event: in a task of few events (HeatStove's two) the whole list is nearly
+        # fixed by the frame, while when each event came differs from episode to episode
+        if self.rng.random() < 0.5:
+            return Question("events", "event_by", self._frame_upto(t), events=(self.pick(self.event_names),))
+        return Question("events", "events_so_far", self._frame_upto(t))
 
     def _time_frame(self, t: int) -> Question | None:
         if self.phases and self.rng.random() < 0.5:
@@ -181,6 +189,8 @@ def phrase(desc: EpisodeDescription, profile: TaskProfile, q: Question, t: int, 
         fields["obj"] = words(q.objects[0])
     elif q.kind == "event_time":
         fields["clause"] = profile.event_question(q.events[0]) + _occurrence_words(desc, q)
+    elif q.kind == "event_by":
+        fields["clause"] = profile.event_question(q.events[0])
     elif q.kind == "elapsed":
         fields["clause"] = profile.elapsed[q.events[0]]
     elif q.kind in ("phase", "phase_length"):

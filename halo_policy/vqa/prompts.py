@@ -29,14 +29,14 @@ to that frame.
 (up to and including the query frame, never later ones). Pick what the task needs most:
    - counting: how many objects of a kind a camera saw in a frame, how many times an event had happened, for how many frames a state (the stove on) had lasted, or how many frames had passed since an event
    - location: the bounding box of an object in a given frame and camera
-   - task events: which task events had happened up to a frame
+   - task events: which task events had happened up to a frame, or whether one had
    - time frame: between which frames an event happened
    - relation: where one object was relative to another (left of, right of, nearest to)
    Rules: ask only what helps to solve the task; refer to frames by number ("frame 12"), never "the \
 first frame" or "the last frame"; name the camera when the answer depends on it.
 3. Answer from the given information only, in as few words as possible: a number ("2"), a box \
 ("[12, 30, 18, 36]"; several boxes separated by commas), a short list of events ("covers lowered, \
-lifted cover 1"), a time frame ("frames 10-20") or a word ("left"). If nothing task-relevant can be \
+lifted cover 1"), a time frame ("frames 10-20") or a word ("left", "yes"). If nothing task-relevant can be \
 asked or answered at that frame, answer "N/A".
 
 Examples:
@@ -44,6 +44,7 @@ Examples:
 - QUERY-FRAME INDEX 12: "What was the location of the red block in frame 12 in the agent-view camera?" \
 -> "[30, 22, 36, 28]"
 - QUERY-FRAME INDEX 38: "Which task events had happened up to frame 38?" -> "picked block, placed in sink"
+- QUERY-FRAME INDEX 20: "By frame 9, did the stove turn on yet?" -> "yes"
 - QUERY-FRAME INDEX 13: "When did the robot lower the covers?" -> "frames 10-11"
 
 Reply with one JSON object and nothing else:
