@@ -165,6 +165,8 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
     scores = evaluate_vqa(out, progress=False)
     assert scores["episodes"] == config["data"]["val_episodes"] and scores["pairs"] > 0
     assert set(scores["families"]) <= {"counting", "location", "events", "time_frame", "relation"}
+    for fam, m in scores["families"].items():  # the kinds split each family's pairs
+        assert sum(k["pairs"] for name, k in scores["kinds"].items() if name.startswith(fam + "/")) == m["pairs"]
     assert all(isinstance(a["predicted"], str) for a in scores["answers"])
     if schedule == "cotrain":  # the training episodes, to set memorisation beside held-out answers
         seen = evaluate_vqa(out, progress=False, split="train")

@@ -99,31 +99,40 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
                 said = policy.answer(batch)[0]
             for r, predicted in zip(chunk, said):
                 rows.append({"episode": r.episode, "query_frame": r.query_frame, "family": r.family,
-                             "question": r.question, "answer": r.answer, "predicted": predicted,
+                             "kind": (r.spec or {}).get("kind"), "question": r.question, "answer": r.answer, "predicted": predicted,
                              "correct": answer_matches(r.answer_type, predicted, r.answer),
                              "majority_family": answer_matches(r.answer_type, by_family.get(r.family, ""), r.answer),
                              "majority_question": answer_matches(r.answer_type, by_question.get(r.question, ""),
                                                                  r.answer)})
             bar.update(len(chunk))
     bar.close()
-    families = {}
-    for fam in FAMILIES:
-        fr = [x for x in rows if x["family"] == fam]
-        if fr:
-            families[fam] = {"pairs": len(fr), "accuracy": float(np.mean([x["correct"] for x in fr])),
-                             "majority_family": float(np.mean([x["majority_family"] for x in fr])),
-                             "majority_question": float(np.mean([x["majority_question"] for x in fr]))}
-    overall = {k: float(np.mean([x[k if k != "accuracy" else "correct"] for x in rows]))
-               for k in ("accuracy", "majority_family", "majority_question")}
+    families = {fam: _scores([x for x in rows if x["family"] == fam]) for fam in FAMILIES
+                if any(x["family"] == fam for x in rows)}
+    # a family mixes kinds whose blind baselines differ (HeatStove's events: the list of events by a
+    # frame is nearly fixed, whether the stove had gone on is not); an LLM's pairs have no kind
+    kinds = {f"{fam}/{kind}": _scores([x for x in rows if x["family"] == fam and x["kind"] == kind])
+             for fam in families for kind in sorted({x["kind"] for x in rows if x["family"] == fam} - {None})}
+    overall = {k: v for k, v in _scores(rows).items() if k != "pairs"}
     return {"run_dir": str(run_dir), "weights": weights, "data": str(data_dir), "vqa": str(vqa_file),
             "split": split if own_data else "all", "episodes": sorted(held_out),
-            "pairs": len(rows), "overall": overall, "families": families, "answers": rows}
+            "pairs": len(rows), "overall": overall, "families": families, "kinds": kinds, "answers": rows}
+
+
+def _scores(rows: list[dict]) -> dict[str, Any]:
+    return {"pairs": len(rows), "accuracy": float(np.mean([x["correct"] for x in rows])),
+            **{k: float(np.mean([x[k] for x in rows])) for k in ("majority_family", "majority_question")}}
 
 
 def format_vqa_eval(result: dict[str, Any]) -> str:
-    lines = [f"{'family':<12} {'pairs':>6} {'accuracy':>9} {'majority/family':>16} {'majority/question':>18}"]
     rows = list(result["families"].items()) + [("all", {"pairs": result["pairs"], **result["overall"]})]
-    for fam, m in rows:
-        lines.append(f"{fam:<12} {m['pairs']:>6} {m['accuracy']:>9.3f} {m['majority_family']:>16.3f} "
-                     f"{m['majority_question']:>18.3f}")
+    kinds = list(result.get("kinds", {}).items())
+    width = max(len(name) for name, _ in rows + kinds)
+    lines = []
+    for title, table in (("family", rows), ("kind", kinds)):
+        if not table:
+            continue
+        lines += ([""] if lines else []) + [f"{title:<{width}} {'pairs':>6} {'accuracy':>9} {'majority/family':>16} "
+                                            f"{'majority/question':>18}"]
+        lines += [f"{name:<{width}} {m['pairs']:>6} {m['accuracy']:>9.3f} {m['majority_family']:>16.3f} "
+                  f"{m['majority_question']:>18.3f}" for name, m in table]
     return "\n".join(lines)
