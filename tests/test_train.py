@@ -192,15 +192,16 @@ def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questio
     out = tmp_path / "run"
     options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2, "box_copy": True}
     spec = TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=options,
-                     train_overrides=FAST | {"epochs": 1, "vqa_questions": 4})
-    result = train(spec)
+                     train_overrides=FAST | {"epochs": 2, "vqa_questions": 4, "max_minutes": 1e-6})
+    result = train(spec)  # stopped by its time budget after one epoch; the resume trains the second
+    assert result["stop"] == "time_budget"
     config = json.loads((out / ckpt.CONFIG).read_text())
     assert {"target", "cover0", "cover1"} <= set(config["policy"]["box_reader_objects"])
     assert config["policy"]["box_reader_size"] == 64 and config["box_reader"]["fit"]["edges_l1"] > 0
     assert set(result["box_reader"]["val"]) == {"agentview", "wrist"}
     reader = {k: v for k, v in load_file(out / ckpt.LAST).items() if k.startswith("box_reader.")}
     assert reader and any(k.startswith("box_read_proj.") for k in load_file(out / ckpt.LAST))
-    train(dataclasses.replace(spec, resume=True, train_overrides=FAST | {"epochs": 2, "vqa_questions": 4}))
+    assert train(dataclasses.replace(spec, resume=True, train_overrides={"max_minutes": 30.0}))["epochs"] == 2
     after = load_file(out / ckpt.LAST)
     assert all(torch.equal(after[k], v) for k, v in reader.items())  # frozen, and not fitted again
     policy, _ = ckpt.load_policy(out)
