@@ -430,7 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="quick", choices=PRESETS)
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped, with its saved "
-                   "settings (--max-minutes may raise its time budget; other settings given are named in a warning and ignored)")
+                   "settings (--max-minutes may raise its time budget; other settings given are named in a "
+                   "warning and ignored)")
     t.add_argument("--epochs", type=int)
     t.add_argument("--max-minutes", type=float)
     t.add_argument("--batch-size", type=int)

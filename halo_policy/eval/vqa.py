@@ -99,7 +99,8 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
                 said = policy.answer(batch)[0]
             for r, predicted in zip(chunk, said):
                 rows.append({"episode": r.episode, "query_frame": r.query_frame, "family": r.family,
-                             "kind": (r.spec or {}).get("kind"), "question": r.question, "answer": r.answer, "predicted": predicted,
+                             "kind": (r.spec or {}).get("kind"), "question": r.question, "answer": r.answer,
+                             "predicted": predicted,
                              "correct": answer_matches(r.answer_type, predicted, r.answer),
                              "majority_family": answer_matches(r.answer_type, by_family.get(r.family, ""), r.answer),
                              "majority_question": answer_matches(r.answer_type, by_question.get(r.question, ""),

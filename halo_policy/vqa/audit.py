@@ -23,7 +23,8 @@ Matching rules (written here, not taken from :mod:`~halo_policy.vqa.families`): 
 IoU >= 0.5 (all boxes of a kind: as a set, one to one); time frames within one frame at each end;
 task events as a multiset (order ignored); whether an event had happened by a frame as yes or no;
 left/right and above/below by box centres (within 3 pixels either word is accepted); nearest by centre
-distance (within 2 pixels of the runner-up either is accepted). A question naming no camera is answered for any camera (counts: objects seen by either).
+distance (within 2 pixels of the runner-up either is accepted). A question naming no camera is
+answered for any camera (counts: objects seen by either).
 Words come from the task profile (:mod:`~halo_policy.vqa.tasks`): object and event names, what is
 counted, the phases; everything else is read from the episode file.
 """
@@ -49,7 +50,8 @@ VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "halluc
 KIND_FAMILY = {"visible_count": "counting", "event_count": "counting", "phase_length": "counting",
                "elapsed": "counting",
                "box": "location", "boxes": "location",
-               "events_so_far": "events", "event_by": "events", "event_time": "time_frame", "phase": "time_frame",
+               "events_so_far": "events", "event_by": "events",
+               "event_time": "time_frame", "phase": "time_frame",
                "left_right": "relation", "above_below": "relation", "nearest": "relation"}
 IOU = 0.5
 FRAME_SLACK = 1  # a stated time frame may be off by this many frames at each end

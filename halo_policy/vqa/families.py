@@ -158,9 +158,9 @@ def memory_dependence(desc: EpisodeDescription, q: Question, query_frame: int) -
             return 0
         if q.answer_type == "frames":
             return 2 if value[0] < query_frame else 0
-        if value == "no":  # not yet by frame s: memory tells it only if the event came before the query frame
+        if q.kind == "event_by":  # yes or no, memory tells it once the event came before the query frame
             first = _occurrence_step(desc, q.events[0], 0)
-            return 2 if first is not None and first <= desc.step(query_frame) - 1 else 0
+            return 2 if first is not None and first < desc.step(query_frame) else 0
         before = min(desc.step(q.frame), desc.step(query_frame) - 1)
         used = [e for e in desc.events if e.step <= before and (q.kind == "events_so_far" or e.name in q.events)]
         return 2 if used else 0
