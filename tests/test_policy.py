@@ -59,6 +59,7 @@ def parallel_readouts(policy, batch):
     ("topk", dict(memory_proprio=False, memory_dropout=0.5)),
     ("topk", dict(keypoints=0, token_positions=False)),
     ("topk", dict(text_tokens=3)),
+    ("topk", dict(text_layers=1)),
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
     ("topk", dict(entry_deltas=True)),
     ("topk", dict(entry_deltas=True, memory_proprio=False)),
@@ -414,6 +415,11 @@ def test_runs_saved_before_the_pooling_options_load_without_them():
     assert old.token_positions is False and old.keypoints == 0 and old.text_tokens == 1
     policy = HaloPolicy(old)
     assert policy.pool.positions is None and policy.keypoints is None and policy.text.query.shape[1] == 1
+
+
+def test_a_run_saved_with_a_field_this_version_lacks_names_it():
+    with pytest.raises(ValueError, match="does not know: box_copy_digits"):
+        PolicyConfig.from_saved(tiny_config().to_dict() | {"box_copy_digits": False})
 
 
 def test_keypoints_default_on_square_grids_and_off_elsewhere():

@@ -112,11 +112,12 @@ def test_the_question_words_reach_the_answer_through_several_text_tokens():
     assert train_and_score(True, opposite_question=True, text_tokens=3) >= 0.95
 
 
-def test_the_question_word_order_reaches_the_answer():
+@pytest.mark.parametrize("text_layers", [0, 1])
+def test_the_question_word_order_reaches_the_answer(text_layers):
     # "was the burner left of the button?" and "was the button left of the burner?" want opposite
     # answers in the same words: only the token positions tell them apart (the positions once
     # started 50 times smaller than the token embeddings, and this stayed at 0.5 after 500 steps)
-    assert train_and_score(True, steps=300, opposite_question="swapped") >= 0.95
+    assert train_and_score(True, steps=300, opposite_question="swapped", text_layers=text_layers) >= 0.95
 
 
 def test_a_question_finds_the_frame_it_names_through_its_frame_reference():

@@ -108,6 +108,12 @@ def test_checkpoint_of_another_policy_is_refused(data, tmp_path):
     run(data, tmp_path / "run", epochs=1, policy="no_memory")
     with pytest.raises(ckpt.CheckpointError, match="no_memory"):
         ckpt.load_policy(tmp_path / "run", expect_policy="halo")
+    config = tmp_path / "run" / ckpt.CONFIG  # one saved by a version with an option this one lacks
+    saved = json.loads(config.read_text())
+    saved["policy"]["box_copy_digits"] = False
+    config.write_text(json.dumps(saved))
+    with pytest.raises(ckpt.CheckpointError, match=r"config\.json: .*does not know: box_copy_digits"):
+        ckpt.load_policy(tmp_path / "run")
 
 
 def test_dataset_without_cache_gets_one_built_and_stale_cache_is_rebuilt(data, tmp_path):

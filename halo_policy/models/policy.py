@@ -87,6 +87,9 @@ class PolicyConfig:
     # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
     # did not help on HeatStove and cost a quarter of the epochs (docs/vqa.md)
     text_tokens: int = 1
+    # self-attention blocks over the question's (or instruction's) tokens before the pooling: pooled
+    # straight from embeddings plus positions, which of two object names came first is a faint signal
+    text_layers: int = 0
     # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
     # query's readout, this many numbers: the annotated objects' positions from the hand
     # (train/dataset.py object_offsets). Training sets it from the data; the closed loop ignores it
@@ -128,7 +131,6 @@ class PolicyConfig:
     # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
     # boxes stayed at the blind baseline even on the training episodes (docs/vqa.md)
     box_copy: bool = False
-
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
             if isinstance(f.default, bool) and not isinstance(getattr(self, f.name), bool):
@@ -139,6 +141,8 @@ class PolicyConfig:
                      "text_tokens", "pixel_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.text_layers < 0:
+            raise ValueError(f"PolicyConfig.text_layers must be 0 or more, got {self.text_layers}")
         if self.horizon < self.stride:
             raise ValueError(f"PolicyConfig.horizon ({self.horizon}) must cover a stride ({self.stride}): "
                              "the closed loop executes `stride` actions of each chunk")
@@ -187,7 +191,12 @@ class PolicyConfig:
 
     @classmethod
     def from_saved(cls, saved: dict) -> "PolicyConfig":
-        """The config a run saved; fields added since then take the value the run was trained with."""
+        """The config a run saved; fields added since then take the value the run was trained with.
+        Raises a ValueError naming the fields this version does not know (a run saved by another one)."""
+        unknown = sorted(set(saved) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"the saved policy config has fields this version of halo-policy does not know: "
+                             f"{', '.join(unknown)} (saved by another version?)")
         return cls(**({"token_positions": False, "keypoints": 0, "text_tokens": 1, "frame_refs": False} | saved))
 
 
@@ -222,21 +231,26 @@ class AttentionPool(nn.Module):
 
 class TextEncoder(nn.Module):
     """Instruction (or question) token ids (B, L) -> `num_queries` tokens (B, n, d): hashed
-    embeddings, positions, learned-query pooling."""
+    embeddings, positions, `layers` self-attention blocks (PolicyConfig.text_layers), learned-query
+    pooling."""
 
-    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, num_queries: int = 1):
+    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, num_queries: int = 1, layers: int = 0):
         super().__init__()
         self.buckets = buckets
         self.embed = nn.Embedding(buckets, d)
         # positions on the scale of the token embeddings (N(0, 1)): started 50 times smaller, the pooled
         # question was a bag of words, and "the burner left of the button?" read as its mirror
         self.pos = nn.Parameter(torch.randn(max_tokens, d))
+        self.context = nn.ModuleList(nn.TransformerEncoderLayer(d, n_heads, 4 * d, dropout=0.0, batch_first=True,
+                                                                norm_first=True) for _ in range(layers))
         self.query = nn.Parameter(torch.randn(1, num_queries, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         B, L = ids.shape
         x = self.embed(ids % self.buckets) + self.pos[:L]
+        for layer in self.context:
+            x = layer(x, src_key_padding_mask=~mask)
         y, _ = self.attn(self.query.expand(B, -1, -1), x, x, key_padding_mask=~mask, need_weights=False)
         return y
 
@@ -320,7 +334,7 @@ class HaloPolicy(nn.Module):
             self.box_read_proj = nn.ModuleList(nn.Linear(5 * len(c.box_reader_objects), d) for _ in range(C))
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens)
+        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens, c.text_layers)
         self.time_proj = nn.Linear(d, d)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout

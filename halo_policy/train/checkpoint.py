@@ -83,7 +83,10 @@ def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | 
 
     run = Path(run)
     config = read_config(run)
-    policy_cfg = PolicyConfig.from_saved(config["policy"])
+    try:
+        policy_cfg = PolicyConfig.from_saved(config["policy"])
+    except ValueError as e:
+        raise CheckpointError(f"{run / CONFIG}: {e}") from None
     if expect_policy is not None and policy_cfg.policy != expect_policy:
         raise CheckpointError(f"{run} holds a {policy_cfg.policy!r} policy, not {expect_policy!r}")
     policy = HaloPolicy(policy_cfg)
