@@ -87,8 +87,9 @@ class PolicyConfig:
     # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
     # did not help on HeatStove and cost a quarter of the epochs (docs/vqa.md)
     text_tokens: int = 1
-    # self-attention blocks over the question's (or instruction's) tokens before the pooling: pooled
-    # straight from embeddings plus positions, which of two object names came first is a faint signal
+    # self-attention blocks over the question's (or instruction's) tokens before the pooling, so each
+    # token is read in its context: on HeatStove (two seeds) it lifted counting, events and time
+    # frames by 2-15 points, not left/right (docs/vqa.md)
     text_layers: int = 0
     # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
     # query's readout, this many numbers: the annotated objects' positions from the hand
