@@ -132,6 +132,7 @@ class PolicyConfig:
     # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
     # boxes stayed at the blind baseline even on the training episodes (docs/vqa.md)
     box_copy: bool = False
+
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
             if isinstance(f.default, bool) and not isinstance(getattr(self, f.name), bool):
