@@ -92,3 +92,59 @@ def test_the_pointer_learns_which_frame_camera_and_slot_a_question_asks_for():
     trained = score(policy, vocab)
     assert untrained <= 0.1, untrained  # 7 frames x 2 cameras x 3 slots to choose from
     assert trained >= 0.9, trained
+
+
+def relation_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVocabulary):
+    """The batch of `copy_question_batch` with other questions: each names a frame, a camera and two
+    slots, and asks whether the first slot's box was left or right of the second's (centres at least
+    3 px apart): only comparing those two reads answers it."""
+    V = 2
+    batch, _ = copy_question_batch(B, F_, g, vocab)
+    boxes = batch[K.BOX_READS][..., :4 * SLOTS].unflatten(-1, (SLOTS, 4)) * SIZE  # (B, F, C, SLOTS, 4)
+    named = batch[K.VQA_FRAME_REFS][..., 0] // STRIDE
+    cam = torch.randint(0, C, (B, V), generator=g)
+    first = torch.randint(0, SLOTS, (B, V), generator=g)
+    second = (first + torch.randint(1, SLOTS, (B, V), generator=g)) % SLOTS
+    at = torch.arange(B)[:, None], named, cam
+    dx = (boxes[(*at, first)] - boxes[(*at, second)])[..., 0::2].mean(-1)  # centre x difference
+    boxes[(*at, first)] += torch.where(dx.abs() < 3, 6.0 * torch.sign(dx + 0.5), 0.0)[..., None] * torch.tensor([1., 0, 1, 0])
+    dx = (boxes[(*at, first)] - boxes[(*at, second)])[..., 0::2].mean(-1)
+    words = [["left", "right"][int(d > 0)] for d in dx.flatten().tolist()]
+    answer = torch.tensor([vocab.encode(w, 4).tolist() for w in words]).view(B, V, -1)
+    reads = torch.cat([(boxes / SIZE).flatten(-2), batch[K.BOX_READS][..., 4 * SLOTS:]], -1)
+    batch |= {K.BOX_READS: reads, K.QUERY_BOX_READS: reads[:, :1], K.VQA_BOX_READS: reads[:, -1:].expand(B, V, -1, -1),
+              K.VQA_QUESTION: torch.stack([torch.full((B, V), 7), 10 + cam, 20 + first, 30 + second], -1),
+              K.VQA_ANSWER: answer, K.VQA_ANSWER_MASK: torch.ones_like(answer, dtype=torch.bool),
+              K.VQA_COPY_BOXES: torch.zeros(B, V, answer.shape[-1], 4),
+              K.VQA_RELATION_BOXES: torch.stack([boxes[(*at, first)], boxes[(*at, second)]], 2)}
+    return batch, words
+
+
+def test_the_box_relation_learns_left_or_right_of_two_reads_a_question_names():
+    torch.manual_seed(0)
+    vocab = AnswerVocabulary.from_answers(["left", "right", "[1, 2, 3, 4]", "N/A"], copy=True)
+    policy = HaloPolicy(tiny_config(answer_vocab=len(vocab), max_answer_tokens=4, box_reader=True, box_copy=True,
+                                    box_relation=True, box_reader_objects=("cube0", "cube1", "bin"),
+                                    box_reader_stems=("cube",), box_reader_size=SIZE))
+    policy.answer_ids.copy_(torch.tensor(vocab.ids))
+
+    def accuracy() -> float:
+        policy.eval()
+        batch, words = relation_question_batch(64, 8, torch.Generator().manual_seed(99), vocab)
+        said = [s for row in policy.answer(batch) for s in row]
+        return sum(s == w for s, w in zip(said, words)) / len(words)
+
+    untrained = accuracy()
+    policy.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(300):
+        batch, _ = relation_question_batch(16, 8, g, vocab)
+        loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert "relation_acc" in metrics
+    trained = accuracy()
+    assert untrained <= 0.65, untrained
+    assert trained >= 0.9, trained  # with the copy alone, 500 steps left it at 0.52

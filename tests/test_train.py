@@ -185,8 +185,8 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
 def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questions, tmp_path):
     """`box_reader=true`: the run takes its slots from the annotations, fits the reader before the
     policy trains (its losses in the config), keeps it fixed through the policy's epochs and a
-    resume, and answers questions and acts in closed loop from the frames alone. With box_copy the
-    answers' boxes are copy tokens, and the answers given are text all the same."""
+    resume, and answers questions and acts in closed loop from the frames alone. With box_copy (and
+    box_relation) the answers' boxes are copy tokens, and the answers given are text all the same."""
     import dataclasses
 
     import torch
@@ -196,7 +196,8 @@ def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questio
     from halo_policy.models.text_head import COPY, COPY_INDEX
 
     out = tmp_path / "run"
-    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2, "box_copy": True}
+    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2, "box_copy": True,
+                      "box_relation": True}
     spec = TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=options,
                      train_overrides=FAST | {"epochs": 2, "vqa_questions": 4, "max_minutes": 1e-6})
     result = train(spec)  # stopped by its time budget after one epoch; the resume trains the second
@@ -216,6 +217,30 @@ def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questio
     assert answers and all(isinstance(a["predicted"], str) for a in answers)
     rolled = evaluate(out, episodes=1, progress=False, max_steps=40)["episodes"]
     assert len(rolled) == 1 and not rolled[0]["failed"]
+
+
+def test_relation_pairs_carry_the_true_boxes_of_the_two_objects_they_compare(data, questions):
+    """box_relation's pointer targets: a left/right (above/below) pair's two boxes, in the order its
+    question names the objects, put the first on the side its answer says; other pairs have none."""
+    from halo_policy.train.box_reading import episode_descriptions
+    from halo_policy.train.vqa_data import relation_boxes
+    from halo_policy.vqa.io import load_vqa
+
+    records = load_vqa(questions, data, kept_only=False).records
+    indices = sorted({r.episode for r in records})
+    descs = dict(zip(indices, episode_descriptions(data, indices)))
+    checked = 0
+    for r in records:
+        boxes = relation_boxes(r, descs[r.episode])
+        kind = (r.spec or {}).get("kind")
+        if kind not in ("left_right", "above_below") or r.answer == "N/A":
+            assert boxes is None
+            continue
+        first, second = ([(x0 + x1) / 2, (y0 + y1) / 2] for x0, y0, x1, y1 in boxes)
+        axis, before = (0, "left") if kind == "left_right" else (1, "above")
+        assert (first[axis] < second[axis]) == (r.answer == before), (r.question, r.answer, boxes)
+        checked += 1
+    assert checked >= 5
 
 
 def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):

@@ -12,6 +12,13 @@ that copy has no pointer loss).
 
 The pointer sees the reads of every memory frame before the question's (and of its current frame),
 not only the entries the top-k retrieval picks: it costs one dot product per read.
+
+Box relation (`PolicyConfig.box_relation`, with the copy): whether one object was left or right of
+(above or below) another in a past frame is a comparison of two reads. With the copy, the answers no
+longer write coordinates, and HeatStove's left/right answers fell to blind in every run with it
+(docs/vqa.md). So two more pointers, one per object the question names, soft-pick a read each; the
+difference of the picked boxes' centres, through a gate of the head's state, adds to the answer's
+logits. Training points them at the two objects' true boxes, as the copy's pointer.
 """
 
 from __future__ import annotations
@@ -25,10 +32,11 @@ from halo_policy.models.box_reader import box_iou
 from halo_policy.vqa.families import BOX_IOU
 
 UNSEEN = -1e9  # the score of a read a question may not point at
+RELATION_SCALE = 4.0  # pixels of centre difference per unit of the relation's input (a margin is 3)
 
 
 class BoxCopy(nn.Module):
-    def __init__(self, d: int, num_cameras: int, slots: int, image_size: int):
+    def __init__(self, d: int, num_cameras: int, slots: int, image_size: int, relation_vocab: int = 0):
         super().__init__()
         self.slots, self.size = slots, image_size
         self.time = nn.Linear(d, d)
@@ -37,6 +45,10 @@ class BoxCopy(nn.Module):
         self.box = nn.Linear(4, d)
         self.query = nn.Linear(d, d)
         self.named = nn.Linear(d, d)
+        self.relation = None
+        if relation_vocab:  # box relation: a pointer per named object, and the logits of their difference
+            self.relation = nn.ModuleDict({"query": nn.Linear(d, 2 * d), "gate": nn.Linear(d, 1),
+                                           "out": nn.Linear(2, relation_vocab)})
 
     def reads(self, reads: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Box reads (..., C, 5 * slots) of frames with time codes (..., d) -> per read (C * slots of
@@ -48,13 +60,26 @@ class BoxCopy(nn.Module):
         return key.flatten(-3, -2), (unit * self.size).flatten(-3, -2), (reads[..., 4 * R:] >= 0.5).flatten(-2)
 
     def scores(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor,
-               keys_now: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+               keys_now: torch.Tensor, seen: torch.Tensor, query: torch.Tensor | None = None) -> torch.Tensor:
         """The text head's states (B, V, L, d), the time codes of the frames the questions name (B, V, d),
         the memory's read keys (B, Sm, d), each question's current frame's (B, V, Sn, d), and which reads
-        each question may point at (B, V, Sm + Sn) -> scores (B, V, L, Sm + Sn)."""
-        q = (self.query(states) + self.named(named)[:, :, None]) / math.sqrt(states.shape[-1])
+        each question may point at (B, V, Sm + Sn) -> scores (B, V, L, Sm + Sn). `query` (B, V, L, d),
+        in place of the copy's own query of the states, is another pointer's (box relation)."""
+        q = self.query(states) if query is None else query
+        q = (q + self.named(named)[:, :, None]) / math.sqrt(states.shape[-1])
         s = torch.cat([torch.einsum("bvld,bsd->bvls", q, keys), torch.einsum("bvld,bvsd->bvls", q, keys_now)], -1)
         return s.masked_fill(~seen[:, :, None], UNSEEN)
+
+    def relation_logits(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor, keys_now: torch.Tensor,
+                        seen: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """As `scores`, with the reads' boxes (B, V, S, 4) -> the logits the two objects' soft-picked boxes
+        add to the answer's (B, V, L, vocab), and each object's pointer scores (B, V, L, 2, S)."""
+        first, second = self.relation["query"](states).chunk(2, -1)
+        scores = torch.stack([self.scores(states, named, keys, keys_now, seen, q) for q in (first, second)], 3)
+        centres = (boxes[..., :2] + boxes[..., 2:]) / 2  # (B, V, S, 2)
+        picked = torch.einsum("bvlos,bvsx->bvlox", scores.softmax(-1), centres)  # (B, V, L, 2 objects, xy)
+        diff = (picked[..., 0, :] - picked[..., 1, :]) / RELATION_SCALE
+        return torch.sigmoid(self.relation["gate"](states)) * self.relation["out"](diff), scores
 
     @staticmethod
     def targets(true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -132,6 +132,10 @@ class PolicyConfig:
     # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
     # boxes stayed at the blind baseline even on the training episodes (docs/vqa.md)
     box_copy: bool = False
+    # with the copy, two more pointers pick the reads of the two objects a left/right (above/below)
+    # question names, and the difference of their centres adds to the answer's logits
+    # (models/box_copy.py): with the copy alone those answers stayed at blind on HeatStove
+    box_relation: bool = False
 
     def __post_init__(self):
         for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
@@ -171,6 +175,8 @@ class PolicyConfig:
             raise ValueError("PolicyConfig.box_reader and pixel_keypoints both read the frames; choose one")
         if self.box_copy and not self.box_reader:
             raise ValueError("PolicyConfig.box_copy copies the box reader's reads; set box_reader=true as well")
+        if self.box_relation and not self.box_copy:
+            raise ValueError("PolicyConfig.box_relation points at reads as the box copy does; set box_copy=true as well")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -362,7 +368,8 @@ class HaloPolicy(nn.Module):
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
-        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size)
+        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size,
+                                 c.answer_vocab if c.box_relation else 0)
                          if c.box_copy and c.answer_vocab and self.box_reader is not None else None)
         self.delta_proj = nn.Linear(d, d) if c.entry_deltas else None
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
@@ -554,11 +561,14 @@ class HaloPolicy(nn.Module):
             metrics["object_loss"] = float(obj.detach())
         if has_vqa:
             answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
-            ce, acc, states = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)
+            B, V, La = batch[K.VQA_ANSWER].shape
+            reads = self._copy_reads(batch) if self.box_copy is not None else None
+            extra = self._relation_logits(reads, B, V)
+            ce, acc, states = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask, extra)
             metrics |= {"vqa_ce": float(ce.detach()), "vqa_token_acc": float(acc)}
-            if self.box_copy is not None and K.VQA_COPY_BOXES in batch:
-                B, V, La = batch[K.VQA_ANSWER].shape
-                scores, boxes, seen = self._copy_pointer(batch, states.view(B, V, La, -1))
+            states = states.view(B, V, La, -1)
+            if reads is not None and K.VQA_COPY_BOXES in batch:
+                scores, boxes, seen = self._copy_pointer(states, reads)
                 target, close = self.box_copy.targets(batch[K.VQA_COPY_BOXES], boxes, seen)
                 on = close & (batch[K.VQA_ANSWER] == COPY_INDEX) & batch[K.VQA_ANSWER_MASK]
                 if bool(on.any()):
@@ -566,13 +576,45 @@ class HaloPolicy(nn.Module):
                     ce = ce + copy_ce
                     metrics |= {"copy_ce": float(copy_ce.detach()),
                                 "copy_acc": float((scores[on].argmax(-1) == target[on]).float().mean())}
+            if extra is not None and K.VQA_RELATION_BOXES in batch:
+                # the two pointers, at the answer's first token, toward the reads of the objects named
+                truth = batch[K.VQA_RELATION_BOXES]  # (B, V, 2, 4), zeros where not a relation
+                named, keys, keys_now, seen, boxes = reads
+                _, scores = self.box_copy.relation_logits(states[:, :, :1], named, keys, keys_now, seen, boxes)
+                target, close = self.box_copy.targets(truth, boxes, seen)
+                on = close & (truth[..., 2] > truth[..., 0])
+                if bool(on.any()):
+                    relation_ce = F.cross_entropy(scores[:, :, 0][on], target[on])
+                    ce = ce + relation_ce
+                    metrics |= {"relation_ce": float(relation_ce.detach()),
+                                "relation_acc": float((scores[:, :, 0][on].argmax(-1) == target[on]).float().mean())}
             loss = loss + vqa_weight * ce
         return loss, metrics
 
-    def _copy_pointer(self, batch: dict, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The box copy's pointer for the text head's states (B, V, L, d) -> its scores (B, V, L, S) over
-        the reads each question may point at, their boxes in pixels (B, V, S, 4) and that mask
-        (B, V, S): the memory frames before the question's (as its retrieval sees them), then its own."""
+    def _copy_pointer(self, states: torch.Tensor, reads: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The box copy's pointer for the text head's states (B, V, L, d) over the batch's `_copy_reads`
+        -> its scores (B, V, L, S), the reads' boxes in pixels (B, V, S, 4) and which it may point at."""
+        named, keys, keys_now, seen, boxes = reads
+        return self.box_copy.scores(states, named, keys, keys_now, seen), boxes, seen
+
+    def _relation_logits(self, reads: tuple | None, B: int, V: int):
+        """The box relation's logits as the text head adds them (states (B * V, L, d) -> (B * V, L,
+        vocab)); None without box_relation."""
+        if reads is None or self.box_copy.relation is None:
+            return None
+        named, keys, keys_now, seen, boxes = reads
+
+        def extra(states: torch.Tensor) -> torch.Tensor:
+            logits, _ = self.box_copy.relation_logits(states.view(B, V, *states.shape[1:]), named, keys, keys_now,
+                                                      seen, boxes)
+            return logits.flatten(0, 1)
+        return extra
+
+    def _copy_reads(self, batch: dict) -> tuple:
+        """What the box copy's pointers choose from, per question: the time code of the frame it names
+        (B, V, d), the keys of the memory's reads (B, Sm, d) and of its own frame's (B, V, Sn, d), which
+        reads it may point at (B, V, Sm + Sn): the memory frames before the question's (as its
+        retrieval sees them), then its own, and their boxes in pixels (B, V, Sm + Sn, 4)."""
         c, d = self.config, self.config.d_model
         valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
         B, Fr = valid.shape
@@ -587,8 +629,7 @@ class HaloPolicy(nn.Module):
         seen = torch.cat([present[:, None] & before.repeat_interleave(per_frame, -1), present_now], -1)
         refs = batch[K.VQA_FRAME_REFS][..., 0]
         named = time_embedding(refs.clamp_min(0), d) * (refs >= 0)[..., None]
-        scores = self.box_copy.scores(states, named, keys, keys_now, seen)
-        return scores, torch.cat([boxes[:, None].expand(B, V, -1, 4), boxes_now], 2), seen
+        return named, keys, keys_now, seen, torch.cat([boxes[:, None].expand(B, V, -1, 4), boxes_now], 2)
 
     @torch.no_grad()
     def answer(self, batch: dict) -> list[list[str]]:
@@ -602,11 +643,12 @@ class HaloPolicy(nn.Module):
         out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
                             batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
         B, V = batch[K.VQA_STEPS].shape
-        tokens, states = self.text_head.greedy(out.flatten(0, 1))
+        reads = self._copy_reads(batch) if self.box_copy is not None else None
+        tokens, states = self.text_head.greedy(out.flatten(0, 1), self._relation_logits(reads, B, V))
         tokens = tokens.view(B, V, -1)
         picked = None
-        if self.box_copy is not None:
-            scores, boxes, _ = self._copy_pointer(batch, states.view(B, V, *states.shape[1:]))
+        if reads is not None:
+            scores, boxes, _ = self._copy_pointer(states.view(B, V, *states.shape[1:]), reads)
             at = scores.argmax(-1)  # (B, V, L)
             picked = boxes.gather(2, at[..., None].expand(*at.shape, 4)).round().long().tolist()
         vocab = AnswerVocabulary.from_ids(self.answer_ids.tolist())

@@ -13,7 +13,7 @@ ids decoded are still Qwen3 ids, so `decode` returns real text.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 import torch
@@ -142,13 +142,14 @@ class TextHead(nn.Module):
         """-> (M, L, vocab) logits of the next token at every position."""
         return self.out(self.hidden(context, inputs))
 
-    def loss(self, context: torch.Tensor, answers: torch.Tensor,
-             mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Teacher-forced cross-entropy. answers (M, L) compact indices ending in EOS, mask (M, L).
+    def loss(self, context: torch.Tensor, answers: torch.Tensor, mask: torch.Tensor,
+             extra: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Teacher-forced cross-entropy. answers (M, L) compact indices ending in EOS, mask (M, L);
+        `extra` maps the states to logits added to the output layer's (box relation).
         Returns (mean loss over answer tokens, token accuracy, the states (M, L, d))."""
         inputs = torch.cat([torch.full_like(answers[:, :1], BOS_BUCKET), answers[:, :-1]], dim=1)
         states = self.hidden(context, inputs)
-        logits = self.out(states)
+        logits = self.out(states) + (0.0 if extra is None else extra(states))
         m = mask.float()
         ce = F.cross_entropy(logits.flatten(0, 1), answers.flatten(), reduction="none").view_as(m)
         loss = (ce * m).sum() / m.sum().clamp_min(1)
@@ -156,16 +157,19 @@ class TextHead(nn.Module):
         return loss, acc, states
 
     @torch.no_grad()
-    def greedy(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Greedy decoding -> (M, max_tokens) compact indices, everything after the first EOS is EOS,
-        and the states (M, max_tokens, d) each was read from (zeros after the last step)."""
+    def greedy(self, context: torch.Tensor,
+               extra: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy decoding (`extra` as in `loss`) -> (M, max_tokens) compact indices, everything after
+        the first EOS is EOS, and the states (M, max_tokens, d) each was read from (zeros after the
+        last step)."""
         M = context.shape[0]
         seq = torch.full((M, 1), BOS_BUCKET, dtype=torch.long, device=context.device)
         done = torch.zeros(M, dtype=torch.bool, device=context.device)
         out, states = [], []
         for _ in range(self.max_tokens):
             state = self.hidden(context, seq)[:, -1]
-            nxt = self.out(state).argmax(-1)
+            logits = self.out(state) + (0.0 if extra is None else extra(state[:, None])[:, 0])
+            nxt = logits.argmax(-1)
             nxt = torch.where(done, torch.full_like(nxt, EOS), nxt)
             out.append(nxt)
             states.append(state)

@@ -16,7 +16,7 @@ from halo_policy.envs.base import CAMERAS
 from halo_policy.models.box_reader import reader_targets
 
 
-def _descriptions(data_dir, indices):
+def episode_descriptions(data_dir, indices):
     from halo_policy.vqa.describe import AnnotationDescriber
 
     store, describer = DatasetStore(data_dir), AnnotationDescriber()
@@ -35,7 +35,7 @@ def box_reader_slots(data_dir, indices) -> dict:
     order over the episodes `indices`) and the task's look-alike stems."""
     from halo_policy.vqa.tasks import profile_for
 
-    descs = _descriptions(data_dir, indices)
+    descs = episode_descriptions(data_dir, indices)
     names = tuple(dict.fromkeys(n for d in descs for n in d.object_names))
     return {"box_reader_objects": names, "box_reader_stems": tuple(profile_for(descs[0].task).numbered_by_place)}
 
@@ -43,7 +43,7 @@ def box_reader_slots(data_dir, indices) -> dict:
 def _targets(config, data_dir, episodes) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per episode, the reader's slot boxes and visibility from its annotations (`reader_targets`)."""
     return [reader_targets(d.boxes, d.visible, d.object_names, config.box_reader_objects, config.box_reader_stems)
-            for d in _descriptions(data_dir, [e.index for e in episodes])]
+            for d in episode_descriptions(data_dir, [e.index for e in episodes])]
 
 
 def fit_box_reader(policy, data_dir, episodes, seed: int, progress: bool = False) -> dict:

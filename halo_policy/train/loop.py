@@ -241,7 +241,7 @@ def train(spec: TrainSpec) -> dict:
         from halo_policy.train.vqa_data import attach_vqa
 
         vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens,
-                                          copy=policy_cfg.box_copy)
+                                          copy=policy_cfg.box_copy, relation=policy_cfg.box_relation)
         if not spec.resume:
             policy_cfg = dataclasses.replace(policy_cfg, answer_vocab=len(vocab), max_answer_tokens=answer_tokens)
 
