@@ -71,23 +71,34 @@ def score(policy, vocab) -> float:
     return sum(answer_matches("box", s, t) for rs, rt in zip(said, truth_text) for s, t in zip(rs, rt)) / truth[..., 0].numel()
 
 
-def test_the_pointer_learns_which_frame_camera_and_slot_a_question_asks_for():
+def copy_policy(answers: list[str], **options) -> tuple[HaloPolicy, AnswerVocabulary]:
+    """A tiny policy with the reader's 3 slots and the box copy (and `options`), and its vocabulary."""
     torch.manual_seed(0)
-    vocab = AnswerVocabulary.from_answers(["[1, 2, 3, 4]", "N/A"], copy=True)
+    vocab = AnswerVocabulary.from_answers(answers, copy=True)
     policy = HaloPolicy(tiny_config(answer_vocab=len(vocab), max_answer_tokens=4, box_reader=True, box_copy=True,
                                     box_reader_objects=("cube0", "cube1", "bin"), box_reader_stems=("cube",),
-                                    box_reader_size=SIZE))
+                                    box_reader_size=SIZE, **options))
     policy.answer_ids.copy_(torch.tensor(vocab.ids))
-    untrained = score(policy, vocab)
+    return policy, vocab
+
+
+def fit(policy: HaloPolicy, make_batch, steps: int = 300) -> dict:
+    """Train on the answers alone, batches of 16 episodes of 8 frames; the last step's metrics."""
     policy.train()
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
-    for _ in range(300):
-        batch, _ = copy_question_batch(16, 8, g, vocab)
-        loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
+    for _ in range(steps):
+        loss, metrics = policy(make_batch(16, 8, g)[0], vqa_weight=1.0, il_weight=0.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
+    return metrics
+
+
+def test_the_pointer_learns_which_frame_camera_and_slot_a_question_asks_for():
+    policy, vocab = copy_policy(["[1, 2, 3, 4]", "N/A"])
+    untrained = score(policy, vocab)
+    metrics = fit(policy, lambda B, F_, g: copy_question_batch(B, F_, g, vocab))
     assert "copy_acc" in metrics
     trained = score(policy, vocab)
     assert untrained <= 0.1, untrained  # 7 frames x 2 cameras x 3 slots to choose from
@@ -121,12 +132,7 @@ def relation_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVo
 
 
 def test_the_box_relation_learns_left_or_right_of_two_reads_a_question_names():
-    torch.manual_seed(0)
-    vocab = AnswerVocabulary.from_answers(["left", "right", "[1, 2, 3, 4]", "N/A"], copy=True)
-    policy = HaloPolicy(tiny_config(answer_vocab=len(vocab), max_answer_tokens=4, box_reader=True, box_copy=True,
-                                    box_relation=True, box_reader_objects=("cube0", "cube1", "bin"),
-                                    box_reader_stems=("cube",), box_reader_size=SIZE))
-    policy.answer_ids.copy_(torch.tensor(vocab.ids))
+    policy, vocab = copy_policy(["left", "right", "[1, 2, 3, 4]", "N/A"], box_relation=True)
 
     def accuracy() -> float:
         policy.eval()
@@ -135,15 +141,7 @@ def test_the_box_relation_learns_left_or_right_of_two_reads_a_question_names():
         return sum(s == w for s, w in zip(said, words)) / len(words)
 
     untrained = accuracy()
-    policy.train()
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(1)
-    for _ in range(300):
-        batch, _ = relation_question_batch(16, 8, g, vocab)
-        loss, metrics = policy(batch, vqa_weight=1.0, il_weight=0.0)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    metrics = fit(policy, lambda B, F_, g: relation_question_batch(B, F_, g, vocab))
     assert "relation_acc" in metrics
     trained = accuracy()
     assert untrained <= 0.65, untrained

@@ -89,7 +89,7 @@ class PolicyConfig:
     text_tokens: int = 1
     # self-attention blocks over the question's (or instruction's) tokens before the pooling, so each
     # token is read in its context: on HeatStove (two seeds) it lifted counting, events and time
-    # frames by 2-15 points, not left/right (docs/vqa.md)
+    # frames by 2-15 points, on RetrieveObject it cost 9 points of counting (docs/vqa.md)
     text_layers: int = 0
     # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
     # query's readout, this many numbers: the annotated objects' positions from the hand
