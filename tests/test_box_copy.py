@@ -109,18 +109,20 @@ def relation_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVo
     """The batch of `copy_question_batch` with other questions: each names a frame, a camera and two
     slots, and asks whether the first slot's box was left or right of the second's (centres at least
     3 px apart): only comparing those two reads answers it."""
-    V = 2
     batch, _ = copy_question_batch(B, F_, g, vocab)
+    V = batch[K.VQA_STEPS].shape[1]
     boxes = batch[K.BOX_READS][..., :4 * SLOTS].unflatten(-1, (SLOTS, 4)) * SIZE  # (B, F, C, SLOTS, 4)
     named = batch[K.VQA_FRAME_REFS][..., 0] // STRIDE
     cam = torch.randint(0, C, (B, V), generator=g)
     first = torch.randint(0, SLOTS, (B, V), generator=g)
     second = (first + torch.randint(1, SLOTS, (B, V), generator=g)) % SLOTS
     at = torch.arange(B)[:, None], named, cam
-    dx = (boxes[(*at, first)] - boxes[(*at, second)])[..., 0::2].mean(-1)  # centre x difference
-    boxes[(*at, first)] += torch.where(dx.abs() < 3, 6.0 * torch.sign(dx + 0.5), 0.0)[..., None] * torch.tensor([1., 0, 1, 0])
-    dx = (boxes[(*at, first)] - boxes[(*at, second)])[..., 0::2].mean(-1)
-    words = [["left", "right"][int(d > 0)] for d in dx.flatten().tolist()]
+    def dx():  # centre x of the first box minus the second's
+        return (boxes[(*at, first)] - boxes[(*at, second)])[..., 0::2].mean(-1)
+
+    near = dx()
+    boxes[(*at, first)] += torch.where(near.abs() < 3, 6.0 * torch.sign(near + 0.5), 0.0)[..., None] * torch.tensor([1., 0, 1, 0])
+    words = [["left", "right"][int(d > 0)] for d in dx().flatten().tolist()]
     answer = torch.tensor([vocab.encode(w, 4).tolist() for w in words]).view(B, V, -1)
     reads = torch.cat([(boxes / SIZE).flatten(-2), batch[K.BOX_READS][..., 4 * SLOTS:]], -1)
     batch |= {K.BOX_READS: reads, K.QUERY_BOX_READS: reads[:, :1], K.VQA_BOX_READS: reads[:, -1:].expand(B, V, -1, -1),

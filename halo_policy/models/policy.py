@@ -134,7 +134,8 @@ class PolicyConfig:
     box_copy: bool = False
     # with the copy, two more pointers pick the reads of the two objects a left/right (above/below)
     # question names, and the difference of their centres adds to the answer's logits
-    # (models/box_copy.py): with the copy alone those answers stayed at blind on HeatStove
+    # (models/box_copy.py): with the copy alone those answers stayed at blind on HeatStove; with it
+    # they reach 0.99 there, but only 0.56 on ReturnToContainer (docs/vqa.md)
     box_relation: bool = False
 
     def __post_init__(self):

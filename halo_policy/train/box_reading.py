@@ -17,6 +17,8 @@ from halo_policy.models.box_reader import reader_targets
 
 
 def episode_descriptions(data_dir, indices):
+    """The annotation descriptions (vqa/describe.py) of the episodes `indices`; a clear error for an
+    episode without object annotations."""
     from halo_policy.vqa.describe import AnnotationDescriber
 
     store, describer = DatasetStore(data_dir), AnnotationDescriber()
