@@ -108,7 +108,8 @@ def test_the_pointer_learns_which_frame_camera_and_slot_a_question_asks_for():
 def relation_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVocabulary):
     """The batch of `copy_question_batch` with other questions: each names a frame, a camera and two
     slots, and asks whether the first slot's box was left or right of the second's (centres at least
-    3 px apart): only comparing those two reads answers it."""
+    3 px apart): only comparing those two reads answers it. The pointer targets name the two slots in
+    every camera, so the relation must also learn which camera's comparison answers."""
     batch, _ = copy_question_batch(B, F_, g, vocab)
     V = batch[K.VQA_STEPS].shape[1]
     boxes = batch[K.BOX_READS][..., :4 * SLOTS].unflatten(-1, (SLOTS, 4)) * SIZE  # (B, F, C, SLOTS, 4)
@@ -129,7 +130,8 @@ def relation_question_batch(B: int, F_: int, g: torch.Generator, vocab: AnswerVo
               K.VQA_QUESTION: torch.stack([torch.full((B, V), 7), 10 + cam, 20 + first, 30 + second], -1),
               K.VQA_ANSWER: answer, K.VQA_ANSWER_MASK: torch.ones_like(answer, dtype=torch.bool),
               K.VQA_COPY_BOXES: torch.zeros(B, V, answer.shape[-1], 4),
-              K.VQA_RELATION_BOXES: torch.stack([boxes[(*at, first)], boxes[(*at, second)]], 2)}
+              K.VQA_RELATION_BOXES: torch.stack([boxes[torch.arange(B)[:, None], named, :, slot]
+                                                 for slot in (first, second)], 2)}  # (B, V, 2, C, 4)
     return batch, words
 
 
@@ -143,8 +145,25 @@ def test_the_box_relation_learns_left_or_right_of_two_reads_a_question_names():
         return sum(s == w for s, w in zip(said, words)) / len(words)
 
     untrained = accuracy()
-    metrics = fit(policy, lambda B, F_, g: relation_question_batch(B, F_, g, vocab))
+    metrics = fit(policy, lambda B, F_, g: relation_question_batch(B, F_, g, vocab), steps=600)
     assert "relation_acc" in metrics
     trained = accuracy()
     assert untrained <= 0.65, untrained
     assert trained >= 0.9, trained  # with the copy alone, 500 steps left it at 0.52
+
+
+def test_relation_targets_are_every_read_of_the_object_in_each_camera():
+    """A still object read alike in every frame of a static camera: any of those reads is a right pick
+    for the relation pointer in that camera, and no read of another camera or slot is."""
+    from halo_policy.models.box_copy import BoxCopy
+
+    copy = BoxCopy(8, num_cameras=2, slots=2, image_size=SIZE)
+    box, other = torch.tensor([10., 10, 20, 20]), torch.tensor([40., 40, 50, 50])
+    per_frame = torch.stack([other, box, box, other])  # camera 0's slots, then camera 1's
+    boxes = per_frame.repeat(3, 1)[None, None]  # (1, 1, 3 frames x 4 reads, 4)
+    truth = torch.zeros(1, 1, 2, 2, 4)
+    truth[0, 0, 0, 0] = box  # the first object in camera 0; camera 1 and the second object unseen
+    right = copy.relation_targets(truth, boxes, torch.ones(1, 1, 12, dtype=torch.bool))
+    assert right[0, 0, 0, 0].nonzero().flatten().tolist() == [1, 5, 9]
+    assert not right[0, 0, 0, 1].any() and not right[0, 0, 1].any()
+    assert copy.read_cameras(12).tolist() == [0, 0, 1, 1] * 3

@@ -220,8 +220,9 @@ def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questio
 
 
 def test_relation_pairs_carry_the_true_boxes_of_the_two_objects_they_compare(data, questions):
-    """box_relation's pointer targets: a left/right (above/below) pair's two boxes, in the order its
-    question names the objects, put the first on the side its answer says; other pairs have none."""
+    """box_relation's pointer targets: a left/right (above/below) pair's two boxes in its own camera,
+    in the order its question names the objects, put the first on the side its answer says; in each
+    camera an object has a box where that camera saw it; other pairs have none."""
     from halo_policy.train.box_reading import episode_descriptions
     from halo_policy.train.vqa_data import relation_boxes
     from halo_policy.vqa.io import load_vqa
@@ -236,7 +237,12 @@ def test_relation_pairs_carry_the_true_boxes_of_the_two_objects_they_compare(dat
         if kind not in ("left_right", "above_below") or r.answer == "N/A":
             assert boxes is None
             continue
-        first, second = ([(x0 + x1) / 2, (y0 + y1) / 2] for x0, y0, x1, y1 in boxes)
+        d = descs[r.episode]
+        per_camera = dict(zip([(n, cam) for n in r.spec["objects"] for cam in d.cameras], boxes))
+        for (n, cam), box in per_camera.items():
+            assert (box != [0, 0, 0, 0]) == d.is_visible(r.spec["frame"], cam, n), (r.question, cam, box)
+        first, second = ([(x0 + x1) / 2, (y0 + y1) / 2] for x0, y0, x1, y1 in
+                         (per_camera[n, r.spec["camera"]] for n in r.spec["objects"]))
         axis, before = (0, "left") if kind == "left_right" else (1, "above")
         assert (first[axis] < second[axis]) == (r.answer == before), (r.question, r.answer, boxes)
         checked += 1

@@ -37,6 +37,6 @@ VQA_QUESTION_MASK = "vqa_question_mask"  # (B, V, L) bool
 VQA_ANSWER = "vqa_answer"  # (B, V, La) compact answer-vocabulary indices ending in EOS
 VQA_ANSWER_MASK = "vqa_answer_mask"  # (B, V, La) bool, False on padding (and for absent questions)
 VQA_COPY_BOXES = "vqa_copy_boxes"  # (B, V, La, 4) the true box of each copy token in the answer (PolicyConfig.box_copy)
-VQA_RELATION_BOXES = "vqa_relation_boxes"  # (B, V, 2, 4) true boxes of a relation question's two objects, else 0 (box_relation)
+VQA_RELATION_BOXES = "vqa_relation_boxes"  # (B, V, 2, C, 4) true boxes of a relation question's two objects per camera, else 0 (box_relation)
 VQA_FRAME_REFS = "vqa_frame_refs"  # (B, V, R) control steps of the frames each question names, -1: none
 FRAME_REFERENCE_SLOTS = 2  # R: the questions we generate name at most two frames

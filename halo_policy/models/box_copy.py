@@ -18,7 +18,13 @@ Box relation (`PolicyConfig.box_relation`, with the copy): whether one object wa
 longer write coordinates, and HeatStove's left/right answers fell to blind in every run with it
 (docs/vqa.md). So two more pointers, one per object the question names, soft-pick a read each; the
 difference of the picked boxes' centres, through a gate of the head's state, adds to the answer's
-logits. Training points them at the two objects' true boxes, as the copy's pointer.
+logits. Training points them at reads that overlap the two objects' true boxes.
+
+The two pointers pick one pair of reads per camera, and a weight of the head's state mixes the
+cameras' answers. A question about the wrist image may be best answered in the agent view: on
+ReturnToContainer "plate 2" is the third plate from the left in the agent view, where the plates
+never move, while which of the wrist's plates it is depends on where the arm is (it is the wrist's
+third visible plate in 0.48 of the training pairs); the two views agree on left/right in 0.83 of them.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ RELATION_SCALE = 4.0  # pixels of centre difference per unit of the relation's i
 class BoxCopy(nn.Module):
     def __init__(self, d: int, num_cameras: int, slots: int, image_size: int, relation_vocab: int = 0):
         super().__init__()
-        self.slots, self.size = slots, image_size
+        self.cameras, self.slots, self.size = num_cameras, slots, image_size
         self.time = nn.Linear(d, d)
         self.camera = nn.Parameter(torch.randn(num_cameras, d) * 0.02)
         self.slot = nn.Parameter(torch.randn(slots, d) * 0.02)
@@ -48,7 +54,8 @@ class BoxCopy(nn.Module):
         self.relation = None
         if relation_vocab:  # box relation: a pointer per named object, and the logits of their difference
             self.relation = nn.ModuleDict({"query": nn.Linear(d, 2 * d), "gate": nn.Linear(d, 1),
-                                           "out": nn.Linear(2, relation_vocab)})
+                                           "camera": nn.Linear(d, num_cameras),
+                                           "out": nn.ModuleList(nn.Linear(2, relation_vocab) for _ in range(num_cameras))})
 
     def reads(self, reads: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Box reads (..., C, 5 * slots) of frames with time codes (..., d) -> per read (C * slots of
@@ -70,16 +77,26 @@ class BoxCopy(nn.Module):
         s = torch.cat([torch.einsum("bvld,bsd->bvls", q, keys), torch.einsum("bvld,bvsd->bvls", q, keys_now)], -1)
         return s.masked_fill(~seen[:, :, None], UNSEEN)
 
+    def read_cameras(self, count: int, device=None) -> torch.Tensor:
+        """The camera of each of `count` reads laid out as `reads` lays them, frame after frame (count,)."""
+        return torch.arange(count, device=device) % (self.cameras * self.slots) // self.slots
+
     def relation_logits(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor, keys_now: torch.Tensor,
                         seen: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """As `scores`, with the reads' boxes (B, V, S, 4) -> the logits the two objects' soft-picked boxes
-        add to the answer's (B, V, L, vocab), and each object's pointer scores (B, V, L, 2, S)."""
+        add to the answer's (B, V, L, vocab), and each object's pointer scores within each camera's
+        reads (B, V, L, 2, C, S)."""
         first, second = self.relation["query"](states).chunk(2, -1)
         scores = torch.stack([self.scores(states, named, keys, keys_now, seen, q) for q in (first, second)], 3)
+        mine = self.read_cameras(boxes.shape[2], boxes.device) == torch.arange(self.cameras, device=boxes.device)[:, None]
+        scores = scores[..., None, :].masked_fill(~mine, UNSEEN)  # (B, V, L, 2, C, S)
         centres = (boxes[..., :2] + boxes[..., 2:]) / 2  # (B, V, S, 2)
-        picked = torch.einsum("bvlos,bvsx->bvlox", scores.softmax(-1), centres)  # (B, V, L, 2 objects, xy)
-        diff = (picked[..., 0, :] - picked[..., 1, :]) / RELATION_SCALE
-        return torch.sigmoid(self.relation["gate"](states)) * self.relation["out"](diff), scores
+        picked = torch.einsum("bvlocs,bvsx->bvlocx", scores.softmax(-1), centres)  # (B, V, L, 2 objects, C, xy)
+        readable = (seen[:, :, None] & mine).any(-1)[:, :, None, :, None]  # (B, V, 1, C, 1): a camera with reads
+        diff = (picked[..., 0, :, :] - picked[..., 1, :, :]) / RELATION_SCALE * readable
+        per_camera = torch.stack([out(diff[..., c, :]) for c, out in enumerate(self.relation["out"])], -2)
+        mix = self.relation["camera"](states).softmax(-1)[..., None]  # (B, V, L, C, 1)
+        return torch.sigmoid(self.relation["gate"](states)) * (mix * per_camera).sum(-2), scores
 
     @staticmethod
     def targets(true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,3 +105,12 @@ class BoxCopy(nn.Module):
         iou = box_iou(true_boxes[:, :, :, None], boxes[:, :, None]) * seen[:, :, None]  # (B, V, L, S)
         best, index = iou.max(-1)
         return index, best >= BOX_IOU
+
+    def relation_targets(self, true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """The two objects' true boxes per camera (B, V, 2, C, 4) and the reads' (B, V, S, 4) -> which reads
+        each relation pointer may pick in each camera (B, V, 2, C, S): those of that camera that overlap
+        the object's box there (IoU >= 0.5). Any of them will do, since only its centre is used: a static
+        camera reads a still object alike in every frame, and one target read among them would be noise."""
+        mine = self.read_cameras(boxes.shape[2], boxes.device) == torch.arange(self.cameras, device=boxes.device)[:, None]
+        iou = box_iou(true_boxes[..., None, :], boxes[:, :, None, None])  # (B, V, 2, C, S)
+        return (iou >= BOX_IOU) & seen[:, :, None, None] & mine

@@ -297,7 +297,7 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
     amask = np.zeros((B, V, La), bool)
     refs = np.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, np.int64)
     copy_boxes = np.zeros((B, V, La, 4), np.float32)
-    relation_boxes = np.zeros((B, V, 2, 4), np.float32)
+    relation_boxes = np.zeros((B, V, 2, C, 4), np.float32)
     qmask[..., 0] = True  # an absent question still needs one visible token
     per_frame = per_frame or {}
     at_questions = {key: np.zeros((B, V, *arrays[0].shape[1:]), arrays[0].dtype) for key, arrays in per_frame.items()}
@@ -314,7 +314,7 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
             if len(p.copy_boxes):  # the copy tokens, in order, and the boxes they stand for
                 copy_boxes[b, v, np.flatnonzero(p.answer == COPY_INDEX)] = p.copy_boxes
             if len(p.relation_boxes):
-                relation_boxes[b, v] = p.relation_boxes
+                relation_boxes[b, v] = p.relation_boxes.reshape(2, C, 4)
     batch |= {K.VQA_FEATURES: torch.from_numpy(feats), K.VQA_PROPRIO: torch.from_numpy(proprio),
               K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),

@@ -28,7 +28,7 @@ class VQAPick(NamedTuple):
     answer: np.ndarray  # compact answer-vocabulary indices ending in EOS
     frame_refs: np.ndarray  # (FRAME_REFERENCE_SLOTS,) control steps of the frames it names, -1: none
     copy_boxes: np.ndarray = np.zeros((0, 4), np.float32)  # (n, 4) the answer's boxes, one per copy token
-    relation_boxes: np.ndarray = np.zeros((0, 4), np.float32)  # (2, 4) a relation's two objects' true boxes
+    relation_boxes: np.ndarray = np.zeros((0, 4), np.float32)  # (2 * C, 4) a relation's objects' true boxes
 
 
 def frame_reference_steps(question: str, frame_steps) -> np.ndarray:
@@ -55,8 +55,10 @@ def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str, copy_
 
 def relation_boxes(record, desc) -> list[list[int]] | None:
     """The true boxes of the two objects a left/right or above/below pair compares, in the order its
-    question names them (from the offline backend's `spec` and the episode's annotations, numbered
-    by place as the questions were); None for any other pair, or one without a spec."""
+    question names them, in each of the episode's cameras at the frame it names (from the offline
+    backend's `spec` and the episode's annotations, numbered by place as the questions were): two
+    times C boxes, object after object, [0, 0, 0, 0] where a camera did not see the object. None for
+    any other pair, one without a spec, or one whose own camera missed either object."""
     spec = record.spec or {}
     if spec.get("kind") not in ("left_right", "above_below") or record.answer == "N/A":
         return None
@@ -65,7 +67,8 @@ def relation_boxes(record, desc) -> list[list[int]] | None:
             or not 0 <= frame < desc.num_frames or not all(n in desc.object_names for n in names)
             or not all(desc.is_visible(frame, camera, n) for n in names)):
         return None
-    return [desc.box(frame, camera, n) for n in names]
+    return [desc.box(frame, cam, n) if desc.is_visible(frame, cam, n) else [0, 0, 0, 0]
+            for n in names for cam in desc.cameras]
 
 
 def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int,
