@@ -21,10 +21,9 @@ difference of the picked boxes' centres, through a gate of the head's state, add
 logits. Training points them at reads that overlap the two objects' true boxes.
 
 The two pointers pick one pair of reads per camera, and a weight of the head's state mixes the
-cameras' answers. A question about the wrist image may be best answered in the agent view: on
-ReturnToContainer "plate 2" is the third plate from the left in the agent view, where the plates
-never move, while which of the wrist's plates it is depends on where the arm is (it is the wrist's
-third visible plate in 0.48 of the training pairs); the two views agree on left/right in 0.83 of them.
+cameras' answers. It was meant to let a wrist question about ReturnToContainer's plates be answered
+in the agent view, where the plates never move; trained, the mixture leans on the wrist, whose
+pointers find the named plate in 0.93 of the test pairs (docs/vqa.md).
 """
 
 from __future__ import annotations
@@ -81,6 +80,10 @@ class BoxCopy(nn.Module):
         """The camera of each of `count` reads laid out as `reads` lays them, frame after frame (count,)."""
         return torch.arange(count, device=device) % (self.cameras * self.slots) // self.slots
 
+    def _camera_masks(self, count: int, device=None) -> torch.Tensor:
+        """Which of `count` reads each camera made (C, count)."""
+        return self.read_cameras(count, device) == torch.arange(self.cameras, device=device)[:, None]
+
     def relation_logits(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor, keys_now: torch.Tensor,
                         seen: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """As `scores`, with the reads' boxes (B, V, S, 4) -> the logits the two objects' soft-picked boxes
@@ -88,7 +91,7 @@ class BoxCopy(nn.Module):
         reads (B, V, L, 2, C, S)."""
         first, second = self.relation["query"](states).chunk(2, -1)
         scores = torch.stack([self.scores(states, named, keys, keys_now, seen, q) for q in (first, second)], 3)
-        mine = self.read_cameras(boxes.shape[2], boxes.device) == torch.arange(self.cameras, device=boxes.device)[:, None]
+        mine = self._camera_masks(boxes.shape[2], boxes.device)
         scores = scores[..., None, :].masked_fill(~mine, UNSEEN)  # (B, V, L, 2, C, S)
         centres = (boxes[..., :2] + boxes[..., 2:]) / 2  # (B, V, S, 2)
         picked = torch.einsum("bvlocs,bvsx->bvlocx", scores.softmax(-1), centres)  # (B, V, L, 2 objects, C, xy)
@@ -111,6 +114,6 @@ class BoxCopy(nn.Module):
         each relation pointer may pick in each camera (B, V, 2, C, S): those of that camera that overlap
         the object's box there (IoU >= 0.5). Any of them will do, since only its centre is used: a static
         camera reads a still object alike in every frame, and one target read among them would be noise."""
-        mine = self.read_cameras(boxes.shape[2], boxes.device) == torch.arange(self.cameras, device=boxes.device)[:, None]
+        mine = self._camera_masks(boxes.shape[2], boxes.device)
         iou = box_iou(true_boxes[..., None, :], boxes[:, :, None, None])  # (B, V, 2, C, S)
         return (iou >= BOX_IOU) & seen[:, :, None, None] & mine
