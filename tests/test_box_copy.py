@@ -167,3 +167,28 @@ def test_relation_targets_are_every_read_of_the_object_in_each_camera():
     assert right[0, 0, 0, 0].nonzero().flatten().tolist() == [1, 5, 9]
     assert not right[0, 0, 0, 1].any() and not right[0, 0, 1].any()
     assert copy.read_cameras(12).tolist() == [0, 0, 1, 1] * 3
+
+
+def test_the_box_relation_adds_to_the_relation_words_at_the_first_token_only():
+    """Its comparison answers left/right (above/below) questions, whose answers are one word: it must
+    not add noise to the other families' answers, nor to later tokens."""
+    from halo_policy.models.text import encode_text
+
+    policy, vocab = copy_policy(["left", "right", "[1, 2, 3, 4]", "N/A", "2"], box_relation=True)
+    batch, _ = relation_question_batch(4, 8, torch.Generator().manual_seed(3), vocab)
+    B, V = batch[K.VQA_STEPS].shape
+    extra = policy._relation_logits(policy._copy_reads(batch), B, V)
+    touched = extra(torch.randn(B * V, 1, policy.config.d_model)).abs().sum((0, 1)) > 0
+    # above and below are not in this vocabulary: no index for them, and nothing else moves
+    assert touched.nonzero().flatten().tolist() == sorted(vocab.index[encode_text(w, 1)[0]] for w in ("left", "right"))
+    head = policy.text_head.eval()
+    context = torch.randn(3, 5, policy.config.d_model)
+    two = vocab.index[encode_text("2", 1)[0]]
+
+    def push(states):  # a huge logit for "2"
+        return torch.zeros(*states.shape[:2], len(vocab)).index_fill(-1, torch.tensor([two]), 1e4)
+    tokens, _ = head.greedy(context, push)
+    assert (tokens[:, 0] == two).all() and not (tokens[:, 1:] == two).any()
+    answers = torch.tensor([vocab.encode("2", 4).tolist()] * 3)
+    loss, accuracy, _ = head.loss(context, answers, torch.ones_like(answers, dtype=torch.bool), push)
+    assert accuracy >= 0.5 and loss < 100  # "2" right at the first token; pushed at EOS too, the loss is ~5,000

@@ -34,14 +34,14 @@ import torch
 from torch import nn
 
 from halo_policy.models.box_reader import box_iou
-from halo_policy.vqa.families import BOX_IOU
+from halo_policy.vqa.families import BOX_IOU, RELATION_WORDS
 
 UNSEEN = -1e9  # the score of a read a question may not point at
 RELATION_SCALE = 4.0  # pixels of centre difference per unit of the relation's input (a margin is 3)
 
 
 class BoxCopy(nn.Module):
-    def __init__(self, d: int, num_cameras: int, slots: int, image_size: int, relation_vocab: int = 0):
+    def __init__(self, d: int, num_cameras: int, slots: int, image_size: int, relation: bool = False):
         super().__init__()
         self.cameras, self.slots, self.size = num_cameras, slots, image_size
         self.time = nn.Linear(d, d)
@@ -51,10 +51,11 @@ class BoxCopy(nn.Module):
         self.query = nn.Linear(d, d)
         self.named = nn.Linear(d, d)
         self.relation = None
-        if relation_vocab:  # box relation: a pointer per named object, and the logits of their difference
+        if relation:  # box relation: a pointer per named object, and the logits of their difference
             self.relation = nn.ModuleDict({"query": nn.Linear(d, 2 * d), "gate": nn.Linear(d, 1),
                                            "camera": nn.Linear(d, num_cameras),
-                                           "out": nn.ModuleList(nn.Linear(2, relation_vocab) for _ in range(num_cameras))})
+                                           "out": nn.ModuleList(nn.Linear(2, len(RELATION_WORDS))
+                                                                for _ in range(num_cameras))})
 
     def reads(self, reads: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Box reads (..., C, 5 * slots) of frames with time codes (..., d) -> per read (C * slots of
@@ -87,8 +88,8 @@ class BoxCopy(nn.Module):
     def relation_logits(self, states: torch.Tensor, named: torch.Tensor, keys: torch.Tensor, keys_now: torch.Tensor,
                         seen: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """As `scores`, with the reads' boxes (B, V, S, 4) -> the logits the two objects' soft-picked boxes
-        add to the answer's (B, V, L, vocab), and each object's pointer scores within each camera's
-        reads (B, V, L, 2, C, S)."""
+        add to the relation words' (B, V, L, 4, in RELATION_WORDS' order), and each object's pointer
+        scores within each camera's reads (B, V, L, 2, C, S)."""
         first, second = self.relation["query"](states).chunk(2, -1)
         scores = torch.stack([self.scores(states, named, keys, keys_now, seen, q) for q in (first, second)], 3)
         mine = self._camera_masks(boxes.shape[2], boxes.device)

@@ -24,8 +24,10 @@ from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mam
 from halo_policy.models.attention import attention_names
 from halo_policy.models.box_copy import UNSEEN, BoxCopy
 from halo_policy.models.box_reader import BoxReader
+from halo_policy.models.text import encode_text
 from halo_policy.models.text_head import COPY_INDEX, AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer
+from halo_policy.vqa.families import RELATION_WORDS
 
 # where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
 PROPRIO_VELOCITY = (3, 4, 5)
@@ -369,8 +371,7 @@ class HaloPolicy(nn.Module):
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
-        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size,
-                                 c.answer_vocab if c.box_relation else 0)
+        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size, c.box_relation)
                          if c.box_copy and c.answer_vocab and self.box_reader is not None else None)
         self.delta_proj = nn.Linear(d, d) if c.entry_deltas else None
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
@@ -601,17 +602,29 @@ class HaloPolicy(nn.Module):
         return self.box_copy.scores(states, named, keys, keys_now, seen), boxes, seen
 
     def _relation_logits(self, reads: tuple | None, B: int, V: int):
-        """The box relation's logits as the text head adds them (states (B * V, L, d) -> (B * V, L,
-        vocab)); None without box_relation."""
+        """The box relation's logits as the text head adds them to an answer's first token (states
+        (B * V, 1, d) -> (B * V, 1, vocab)), nonzero only on the relation words; None without
+        box_relation."""
         if reads is None or self.box_copy.relation is None:
             return None
         named, keys, keys_now, seen, boxes = reads
+        words = self._relation_words()
+        have = words >= 0
 
         def extra(states: torch.Tensor) -> torch.Tensor:
             logits, _ = self.box_copy.relation_logits(states.view(B, V, *states.shape[1:]), named, keys, keys_now,
                                                       seen, boxes)
-            return logits.flatten(0, 1)
+            full = logits.new_zeros(*logits.shape[:-1], self.config.answer_vocab)
+            return full.index_copy(-1, words[have], logits[..., have]).flatten(0, 1)
         return extra
+
+    def _relation_words(self) -> torch.Tensor:
+        """The answer vocabulary's indices of RELATION_WORDS (4,), -1 for a word its answers never used."""
+        ids = [encode_text(w, 2) for w in RELATION_WORDS]
+        if any(len(i) != 1 for i in ids):
+            raise ValueError(f"box_relation needs each of {RELATION_WORDS} to be one Qwen3 token; got {ids}")
+        match = self.answer_ids[None] == torch.tensor(ids, device=self.answer_ids.device)  # (4, vocab)
+        return torch.where(match.any(-1), match.float().argmax(-1), -1)
 
     def _copy_reads(self, batch: dict) -> tuple:
         """What the box copy's pointers choose from, per question: the time code of the frame it names

@@ -145,11 +145,14 @@ class TextHead(nn.Module):
     def loss(self, context: torch.Tensor, answers: torch.Tensor, mask: torch.Tensor,
              extra: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher-forced cross-entropy. answers (M, L) compact indices ending in EOS, mask (M, L);
-        `extra` maps the states to logits added to the output layer's (box relation).
+        `extra` maps the first token's states (M, 1, d) to logits added to the output layer's there
+        (box relation, whose answers are one word).
         Returns (mean loss over answer tokens, token accuracy, the states (M, L, d))."""
         inputs = torch.cat([torch.full_like(answers[:, :1], BOS_BUCKET), answers[:, :-1]], dim=1)
         states = self.hidden(context, inputs)
-        logits = self.out(states) + (0.0 if extra is None else extra(states))
+        logits = self.out(states)
+        if extra is not None:
+            logits = torch.cat([logits[:, :1] + extra(states[:, :1]), logits[:, 1:]], dim=1)
         m = mask.float()
         ce = F.cross_entropy(logits.flatten(0, 1), answers.flatten(), reduction="none").view_as(m)
         loss = (ce * m).sum() / m.sum().clamp_min(1)
@@ -168,7 +171,7 @@ class TextHead(nn.Module):
         out, states = [], []
         for _ in range(self.max_tokens):
             state = self.hidden(context, seq)[:, -1]
-            logits = self.out(state) + (0.0 if extra is None else extra(state[:, None])[:, 0])
+            logits = self.out(state) + (extra(state[:, None])[:, 0] if extra is not None and not out else 0.0)
             nxt = logits.argmax(-1)
             nxt = torch.where(done, torch.full_like(nxt, EOS), nxt)
             out.append(nxt)

@@ -48,6 +48,7 @@ NA = "N/A"
 BOX_IOU = 0.5  # a predicted box matches when its IoU with the true one is at least this
 RELATION_MARGIN = 3  # pixels between box centres for left/right or above/below to be asked
 NEAREST_MARGIN = 2.0  # pixels by which the nearest object must beat the second nearest
+RELATION_WORDS = ("left", "right", "above", "below")  # the answers of left_right, then above_below
 CAMERA_WORDS = {"agentview": "agent-view", "wrist": "wrist"}
 ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth")
 
@@ -131,7 +132,7 @@ def truth(desc: EpisodeDescription, q: Question, frame: int | None = None) -> An
         d = _centre(desc.box(s, cam, a))[axis] - _centre(desc.box(s, cam, b))[axis]
         if abs(d) < RELATION_MARGIN:
             return None
-        return ("left", "right")[d > 0] if axis == 0 else ("above", "below")[d > 0]
+        return RELATION_WORDS[2 * axis + (d > 0)]
     if k == "nearest":
         anchor, *members = q.objects
         if not desc.is_visible(s, cam, anchor):
