@@ -17,8 +17,9 @@ Box relation (`PolicyConfig.box_relation`, with the copy): whether one object wa
 (above or below) another in a past frame is a comparison of two reads. With the copy, the answers no
 longer write coordinates, and HeatStove's left/right answers fell to blind in every run with it
 (docs/vqa.md). So two more pointers, one per object the question names, soft-pick a read each; the
-difference of the picked boxes' centres, through a gate of the head's state, adds to the answer's
-logits. Training points them at reads that overlap the two objects' true boxes.
+difference of the picked boxes' centres, through a gate of the head's state, adds to the logits of
+the four relation words at the answer's first token (the answers are one word). Training points them
+at reads that overlap the two objects' true boxes.
 
 The two pointers pick one pair of reads per camera, and a weight of the head's state mixes the
 cameras' answers. It was meant to let a wrist question about ReturnToContainer's plates be answered
