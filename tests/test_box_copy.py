@@ -192,3 +192,17 @@ def test_the_box_relation_adds_to_the_relation_words_at_the_first_token_only():
     answers = torch.tensor([vocab.encode("2", 4).tolist()] * 3)
     loss, accuracy, _ = head.loss(context, answers, torch.ones_like(answers, dtype=torch.bool), push)
     assert accuracy >= 0.5 and loss < 100  # "2" right at the first token; pushed at EOS too, the loss is ~5,000
+
+
+def test_copy_targets_are_every_read_that_overlaps_the_true_box():
+    """The copied box is all that is scored, so any visible read within IoU 0.5 of the true box is a
+    right pick, whatever its frame or camera, and no other read is."""
+    from halo_policy.models.box_copy import BoxCopy
+
+    box, near, other = torch.tensor([10., 10, 20, 20]), torch.tensor([10., 11, 20, 21]), torch.tensor([40., 40, 50, 50])
+    boxes = torch.stack([other, box, near, other, box, box])[None, None]  # (1, 1, 6 reads, 4)
+    seen = torch.tensor([True, True, True, True, True, False])[None, None]
+    right = BoxCopy.targets(box.expand(1, 1, 2, 4), boxes, seen)  # two copy positions, the same box
+    assert right[0, 0, 0].nonzero().flatten().tolist() == [1, 2, 4]  # the unseen sixth read is not a pick
+    ce, acc = BoxCopy.pointer_loss(torch.tensor([[0., 5, 5, 0, 5, 0]]), right[0, 0, :1])
+    assert acc == 1.0 and ce < 0.05

@@ -7,7 +7,7 @@ writing those boxes out as digits, stayed at the blind baseline, even on its tra
 layer is not what it learns. So a copy token in the answer vocabulary stands for a whole box, and
 where the head emits it a pointer picks the read to copy: the head's state, with the time code of the
 frame the question names, scored against a key made of each read's frame time code, camera, slot and
-box. Training points at the visible read that best matches the true box (IoU >= 0.5; where none does,
+box. Training points at any visible read that matches the true box (IoU >= 0.5; where none does,
 that copy has no pointer loss).
 
 The pointer sees the reads of every memory frame before the question's (and of its current frame),
@@ -104,12 +104,19 @@ class BoxCopy(nn.Module):
         return torch.sigmoid(self.relation["gate"](states)) * (mix * per_camera).sum(-2), scores
 
     @staticmethod
-    def targets(true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """True boxes (B, V, L, 4) and the reads' (B, V, S, 4) -> per position the read that overlaps the
-        true box most (B, V, L), and whether it overlaps it enough to count as the same box (B, V, L)."""
-        iou = box_iou(true_boxes[:, :, :, None], boxes[:, :, None]) * seen[:, :, None]  # (B, V, L, S)
-        best, index = iou.max(-1)
-        return index, best >= BOX_IOU
+    def targets(true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """True boxes (B, V, L, 4) and the reads' (B, V, S, 4) -> which reads the pointer may pick at each
+        position (B, V, L, S): every read it may point at that overlaps the true box enough to count as
+        the same box (IoU >= 0.5), since the copied box is all that is scored. A static camera reads a
+        still object alike in every frame; a single best-overlap target among those reads is noise."""
+        return (box_iou(true_boxes[:, :, :, None], boxes[:, :, None]) >= BOX_IOU) & seen[:, :, None]
+
+    @staticmethod
+    def pointer_loss(scores: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pointer scores (N, S) and which reads are right picks (N, S), each row with at least one ->
+        the mean negative log of the probability on the right picks, and how often the argmax is one."""
+        ce = (scores.logsumexp(-1) - scores.masked_fill(~right, UNSEEN).logsumexp(-1)).mean()
+        return ce, right.gather(-1, scores.argmax(-1, keepdim=True)).float().mean()
 
     def relation_targets(self, true_boxes: torch.Tensor, boxes: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
         """The two objects' true boxes per camera (B, V, 2, C, 4) and the reads' (B, V, S, 4) -> which reads

@@ -22,7 +22,7 @@ from torch import nn
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
 from halo_policy.models.attention import attention_names
-from halo_policy.models.box_copy import UNSEEN, BoxCopy
+from halo_policy.models.box_copy import BoxCopy
 from halo_policy.models.box_reader import BoxReader
 from halo_policy.models.text import encode_text
 from halo_policy.models.text_head import COPY_INDEX, AnswerVocabulary, TextHead
@@ -571,13 +571,12 @@ class HaloPolicy(nn.Module):
             states = states.view(B, V, La, -1)
             if reads is not None and K.VQA_COPY_BOXES in batch:
                 scores, boxes, seen = self._copy_pointer(states, reads)
-                target, close = self.box_copy.targets(batch[K.VQA_COPY_BOXES], boxes, seen)
-                on = close & (batch[K.VQA_ANSWER] == COPY_INDEX) & batch[K.VQA_ANSWER_MASK]
+                right = self.box_copy.targets(batch[K.VQA_COPY_BOXES], boxes, seen)  # (B, V, L, S)
+                on = right.any(-1) & (batch[K.VQA_ANSWER] == COPY_INDEX) & batch[K.VQA_ANSWER_MASK]
                 if bool(on.any()):
-                    copy_ce = F.cross_entropy(scores[on], target[on])
+                    copy_ce, copy_acc = self.box_copy.pointer_loss(scores[on], right[on])
                     ce = ce + copy_ce
-                    metrics |= {"copy_ce": float(copy_ce.detach()),
-                                "copy_acc": float((scores[on].argmax(-1) == target[on]).float().mean())}
+                    metrics |= {"copy_ce": float(copy_ce.detach()), "copy_acc": float(copy_acc)}
             if extra is not None and K.VQA_RELATION_BOXES in batch:
                 # the two pointers, at the answer's first token, toward the reads of the objects named,
                 # in each camera that saw them
@@ -587,11 +586,9 @@ class HaloPolicy(nn.Module):
                 right = self.box_copy.relation_targets(truth, boxes, seen)  # (B, V, 2, C, S)
                 scores, on = scores[:, :, 0], right.any(-1)  # (B, V, 2, C, S), (B, V, 2, C)
                 if bool(on.any()):
-                    scores, right = scores[on], right[on]
-                    relation_ce = (scores.logsumexp(-1) - scores.masked_fill(~right, UNSEEN).logsumexp(-1)).mean()
+                    relation_ce, relation_acc = self.box_copy.pointer_loss(scores[on], right[on])
                     ce = ce + relation_ce
-                    metrics |= {"relation_ce": float(relation_ce.detach()),
-                                "relation_acc": float(right.gather(-1, scores.argmax(-1, keepdim=True)).float().mean())}
+                    metrics |= {"relation_ce": float(relation_ce.detach()), "relation_acc": float(relation_acc)}
             loss = loss + vqa_weight * ce
         return loss, metrics
 
