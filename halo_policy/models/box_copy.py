@@ -123,6 +123,5 @@ class BoxCopy(nn.Module):
         each relation pointer may pick in each camera (B, V, 2, C, S): those of that camera that overlap
         the object's box there (IoU >= 0.5). Any of them will do, since only its centre is used: a static
         camera reads a still object alike in every frame, and one target read among them would be noise."""
-        mine = self._camera_masks(boxes.shape[2], boxes.device)
-        iou = box_iou(true_boxes[..., None, :], boxes[:, :, None, None])  # (B, V, 2, C, S)
-        return (iou >= BOX_IOU) & seen[:, :, None, None] & mine
+        right = self.targets(true_boxes.flatten(2, 3), boxes, seen).unflatten(2, true_boxes.shape[2:4])
+        return right & self._camera_masks(boxes.shape[2], boxes.device)

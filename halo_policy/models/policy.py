@@ -565,7 +565,8 @@ class HaloPolicy(nn.Module):
             answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
             B, V, La = batch[K.VQA_ANSWER].shape
             reads = self._copy_reads(batch) if self.box_copy is not None else None
-            extra = self._relation_logits(reads, B, V)
+            relation = {}  # the relation's pointer scores, kept where the text head computes them
+            extra = self._relation_logits(reads, B, V, relation)
             ce, acc, states = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask, extra)
             metrics |= {"vqa_ce": float(ce.detach()), "vqa_token_acc": float(acc)}
             states = states.view(B, V, La, -1)
@@ -581,10 +582,9 @@ class HaloPolicy(nn.Module):
                 # the two pointers, at the answer's first token, toward the reads of the objects named,
                 # in each camera that saw them
                 truth = batch[K.VQA_RELATION_BOXES]  # (B, V, 2, C, 4), zeros where not a relation or not seen
-                named, keys, keys_now, seen, boxes = reads
-                _, scores = self.box_copy.relation_logits(states[:, :, :1], named, keys, keys_now, seen, boxes)
+                *_, seen, boxes = reads
                 right = self.box_copy.relation_targets(truth, boxes, seen)  # (B, V, 2, C, S)
-                scores, on = scores[:, :, 0], right.any(-1)  # (B, V, 2, C, S), (B, V, 2, C)
+                scores, on = relation["scores"][:, :, 0], right.any(-1)  # (B, V, 2, C, S), (B, V, 2, C)
                 if bool(on.any()):
                     relation_ce, relation_acc = self.box_copy.pointer_loss(scores[on], right[on])
                     ce = ce + relation_ce
@@ -598,10 +598,10 @@ class HaloPolicy(nn.Module):
         named, keys, keys_now, seen, boxes = reads
         return self.box_copy.scores(states, named, keys, keys_now, seen), boxes, seen
 
-    def _relation_logits(self, reads: tuple | None, B: int, V: int):
+    def _relation_logits(self, reads: tuple | None, B: int, V: int, keep: dict | None = None):
         """The box relation's logits as the text head adds them to an answer's first token (states
         (B * V, 1, d) -> (B * V, 1, vocab)), nonzero only on the relation words; None without
-        box_relation."""
+        box_relation. `keep["scores"]` gets its pointers' scores (B, V, 1, 2, C, S), for their loss."""
         if reads is None or self.box_copy.relation is None:
             return None
         named, keys, keys_now, seen, boxes = reads
@@ -609,8 +609,10 @@ class HaloPolicy(nn.Module):
         have = words >= 0
 
         def extra(states: torch.Tensor) -> torch.Tensor:
-            logits, _ = self.box_copy.relation_logits(states.view(B, V, *states.shape[1:]), named, keys, keys_now,
-                                                      seen, boxes)
+            logits, scores = self.box_copy.relation_logits(states.view(B, V, *states.shape[1:]), named, keys,
+                                                           keys_now, seen, boxes)
+            if keep is not None:
+                keep["scores"] = scores
             full = logits.new_zeros(*logits.shape[:-1], self.config.answer_vocab)
             return full.index_copy(-1, words[have], logits[..., have]).flatten(0, 1)
         return extra
