@@ -47,6 +47,7 @@ class ScriptedExpert:
         self.belief = self.task.guess_hidden(rng) if reactive else dict(self.task.hidden)
         self.grip = OPEN
         self.miss, self._miss_rng = 0.0, None  # add_corrections
+        self.aim = np.zeros(2)  # aim_off
         self.decision_step: int | None = None
         self._plan = self.script()
         self.done = False
@@ -69,6 +70,15 @@ class ScriptedExpert:
         dropped 2.5 cm off a bin's centre along the fingers' axis cannot be grasped again: an open
         finger meets the wall.)"""
         self.miss, self._miss_rng = float(miss), rng
+
+    def aim_off(self, dx: float, dy: float) -> None:
+        """Aim every grasp, release and press `(dx, dy)` metres off its target, without correcting:
+        the error a policy learned from 64 px frames makes (1 cm is under a pixel in the agent view).
+        The tasks' tolerance tests ask the expert to succeed like this 3 cm off in x, y and both."""
+        self.aim = np.array([dx, dy], dtype=float)
+
+    def aimed(self, x: float, y: float) -> tuple[float, float]:
+        return float(x + self.aim[0]), float(y + self.aim[1])
 
     def mark_decision(self) -> None:
         """Called by scripts at the step where the remembered information decides the action."""
@@ -107,6 +117,7 @@ class ScriptedExpert:
     def grasp(self, pos, lift_z: float = LIFT_Z) -> Skill:
         """Pick whatever is centred at `pos` (its centre between the fingertips) and lift it."""
         x, y, z = pos
+        x, y = self.aimed(x, y)
         z = max(z + sc.GRASP_Z_ABOVE, sc.PALM_MIN_Z)  # the palm height to close at
         yield from self.set_grip(OPEN, 2)
         yield from self.move_to((x, y, lift_z), tol=0.01)
@@ -125,6 +136,7 @@ class ScriptedExpert:
     def release_at(self, pos, lift_z: float = LIFT_Z) -> Skill:
         """Carry the held object above `pos` (x, y, centre z on arrival) and let go."""
         x, y, z = pos
+        x, y = self.aimed(x, y)
         z = max(z + sc.GRASP_Z_ABOVE, sc.PALM_MIN_Z) + 0.005
         yield from self.move_to((x, y, lift_z), tol=0.008)
         if self.miss:  # 5 cm over the drop height: the held object clears bin walls
@@ -139,6 +151,7 @@ class ScriptedExpert:
     def press(self, name: str, lift_z: float = 0.16) -> Skill:
         """Press a button down with closed fingers and come back up."""
         x, y, z = self.env.body_pos(name)  # the cap's body, at rest
+        x, y = self.aimed(x, y)
         yield from self.set_grip(CLOSED, 3)
         yield from self.move_to((x, y, lift_z), tol=0.01)
         yield from self.move_to((x, y, z + 0.13), tol=0.006, jitter=False)

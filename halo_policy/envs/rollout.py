@@ -85,10 +85,12 @@ def _record(env, env_id, seed, preset, reactive, frame_every, corrections=0.0) -
     )
 
 
-def run_expert(env, seed: int, reactive: bool = False) -> dict:
-    """Roll the expert out without recording anything; for measuring success rates cheaply."""
+def run_expert(env, seed: int, reactive: bool = False, aim=(0.0, 0.0)) -> dict:
+    """Roll the expert out without recording anything; for measuring success rates cheaply.
+    `aim`: every grasp, release and press aimed this many metres off in (x, y) (`ScriptedExpert.aim_off`)."""
     env.reset(seed=seed)
     expert = env.task.make_expert(np.random.default_rng([seed, 1]), reactive=reactive)
+    expert.aim_off(*aim)
     steps, done = 0, False
     while not done:
         _, _, terminated, truncated, _ = env.step(expert.act())

@@ -12,17 +12,37 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TABLE_Z = 0.0  # the table top is the z = 0 plane
+TABLE_HALF = (0.5, 0.4, 0.02)
 HOME = np.array([0.0, -0.05, 0.30])  # palm home position (fingertips ~0.25 m above the table)
 WORKSPACE_LOW = np.array([-0.36, -0.30, 0.085])  # z: the lowest palm height, fingertips just above the table
 WORKSPACE_HIGH = np.array([0.36, 0.30, 0.40])
-FINGER_OPEN = 0.045  # each finger's travel from the centre when fully open (gap 9 cm)
-FINGER_HALF_WIDTH = 0.012  # each finger's half extent in y, across the closing axis
+# task suite v1: wide fingers that open far, so that a grasp aimed 3 cm off in x (the closing axis)
+# or in y still closes on a 4 cm object (v0's 4.5 cm travel and 2.4 cm width failed beyond ~2 cm)
+FINGER_OPEN = 0.065  # each finger's travel from the centre when fully open (gap 13 cm)
+FINGER_HALF_WIDTH = 0.03  # each finger's half extent in y, across the closing axis
+# objects a grasp may touch stand this far apart (centres, along x): an open finger 3 cm off
+# (6.5 cm travel, 6 mm thick) stays clear of a neighbouring 4 cm object
+GRASP_CLEARANCE = 0.13
+CHUTE_RUN = 0.26  # a chute's ramp ends this far in front of its hole (add_chute)
+CHUTE_HALF = 0.065  # the hole's half side: a block let go 3 cm off its centre still falls in
 GRASP_Z_ABOVE = 0.047  # palm height above an object's centre when its centre is between the fingertips
 PALM_MIN_Z = 0.086  # lowest useful palm height: fingertips 4 mm above the table
 CUBE_HALF = 0.02  # the 4 cm objects
 BUTTON_TRAVEL, BUTTON_CAP_HALF = 0.012, 0.012
 BUTTON_CAP_Z = 0.022 + BUTTON_TRAVEL  # cap body above the button's base, at rest
 BUTTON_PRESSED_Q = -0.008  # cap joint position below which a button counts as pressed
+
+
+def in_chute(pos, hole_xy, half: float = CHUTE_HALF) -> bool:
+    """Whether a position lies under the table inside a chute (add_chute): stored, and hidden."""
+    x, y = hole_xy
+    return bool(abs(pos[0] - x) < half and y - half - CHUTE_RUN < pos[1] < y + half and pos[2] < -0.03)
+
+
+def over_hole(pos, hole_xy, half: float = CHUTE_HALF, height: float = 0.1) -> bool:
+    """Whether a position lies in the column above a chute's hole, up to `height` over the table:
+    an object here is going in."""
+    return bool(abs(pos[0] - hole_xy[0]) < half and abs(pos[1] - hole_xy[1]) < half and -0.03 <= pos[2] < height)
 
 
 def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -53,6 +73,7 @@ class Scene:
     # memory question is worth. A scripted partner's gripper keeps the defaults
     finger_open: float = FINGER_OPEN
     finger_half_width: float = FINGER_HALF_WIDTH
+    table_hole: tuple[float, float, float] | None = None  # (x, y, half) of a chute's hole (add_chute)
 
     # --- props -------------------------------------------------------------------------------
     def add_cube(self, name: str, pos, rgba, half=CUBE_HALF, mass=0.05) -> None:
@@ -120,6 +141,35 @@ class Scene:
             f'pos="0 0 {BUTTON_CAP_HALF}" rgba="{_v(rgba)}" mass="0.02"/></body></body>'
         )
 
+    def add_chute(self, name: str, xy, half: float, rgba=(0.12, 0.12, 0.14, 1)) -> None:
+        """A square hole in the table top at `xy` over a chute that slides what falls in under the
+        table towards the front (-y), where the table top hides it from every camera above it.
+
+        Storing is a drop: no walls to clear, so a release 3 cm off still lands inside, and nothing
+        stored can be seen (or counted by looking) afterwards. The ramp's low friction (its
+        priority makes it win over the objects' own) lets a block slide at 25 degrees."""
+        if self.table_hole is not None:
+            raise ValueError("a scene has at most one chute")
+        self.table_hole = (float(xy[0]), float(xy[1]), float(half))
+        x, y = xy
+        drop, length = 0.15, 2 * half + CHUTE_RUN
+        angle = float(np.arctan2(drop, length))
+        y_mid, z_mid = y + half - length / 2, -0.06 - drop / 2
+        w = 0.005
+        geoms = [
+            f'<geom name="{name}_ramp" type="box" pos="{_v((x, y_mid, z_mid))}" euler="{-angle:.5f} 0 0" '
+            f'size="{half} {length / 2 / np.cos(angle):.5f} {w}" rgba="{_v(rgba)}" friction="0.05 0.01 0.001" '
+            f'priority="1"/>',
+        ]
+        for i, sx in enumerate((-1, 1)):  # side walls, the hole's back wall and the front stop
+            geoms.append(f'<geom name="{name}_wall{i}" type="box" pos="{_v((x + sx * (half + w), y_mid, -0.15))}" '
+                         f'size="{w} {length / 2 + w} 0.11" rgba="{_v(rgba)}"/>')
+        geoms.append(f'<geom name="{name}_wall2" type="box" pos="{_v((x, y + half + w, -0.15))}" '
+                     f'size="{half} {w} 0.11" rgba="{_v(rgba)}"/>')
+        geoms.append(f'<geom name="{name}_wall3" type="box" pos="{_v((x, y + half - length - w, -0.15))}" '
+                     f'size="{half} {w} 0.11" rgba="{_v(rgba)}"/>')
+        self.bodies.append(f'<body name="{name}">{"".join(geoms)}</body>')
+
     def add_gripper(self, prefix: str, home, cameras: bool) -> None:
         """A second gripper (a scripted partner), same mechanics as the robot's."""
         self.extra_grippers.append(_gripper_xml(prefix, home, cameras=cameras, image_size=self.image_size))
@@ -143,7 +193,7 @@ class Scene:
   </default>
   <worldbody>
     <geom name="floor" type="plane" size="2 2 0.05" pos="0 0 -0.75" rgba="0.25 0.25 0.27 1"/>
-    <geom name="table" type="box" size="0.5 0.4 0.02" pos="0 0 -0.02" rgba="0.62 0.52 0.40 1" friction="1 0.01 0.001"/>
+    {self._table_xml()}
     <camera name="agentview" pos="{_v(front)}" xyaxes="{front_axes}" fovy="52"/>
     {_gripper_xml("hand", HOME, True, self.image_size, self.finger_open, self.finger_half_width)}
     {"".join(self.extra_grippers)}
@@ -154,9 +204,25 @@ class Scene:
 </mujoco>"""
 
 
+    def _table_xml(self) -> str:
+        """The table top: one box, or four around the chute's hole."""
+        hx, hy, hz = TABLE_HALF
+        style = 'rgba="0.62 0.52 0.40 1" friction="1 0.01 0.001"'
+        if self.table_hole is None:
+            return f'<geom name="table" type="box" size="{hx} {hy} {hz}" pos="0 0 {-hz}" {style}/>'
+        x, y, h = self.table_hole
+        parts = [  # (x0, x1, y0, y1): left and right of the hole full depth, then in front and behind it
+            (-hx, x - h, -hy, hy), (x + h, hx, -hy, hy), (x - h, x + h, -hy, y - h), (x - h, x + h, y + h, hy)]
+        return "".join(
+            f'<geom name="table{"" if i == 0 else i}" type="box" size="{_v(((x1 - x0) / 2, (y1 - y0) / 2, hz))}" '
+            f'pos="{_v(((x0 + x1) / 2, (y0 + y1) / 2, -hz))}" {style}/>'
+            for i, (x0, x1, y0, y1) in enumerate(parts))
+
+
 def _gripper_xml(prefix: str, home, cameras: bool, image_size: int, finger_open: float = FINGER_OPEN,
                  finger_half_width: float = FINGER_HALF_WIDTH) -> str:
-    cam = (f'<camera name="wrist" pos="0 -0.045 -0.02" xyaxes="1 0 0 0 0.94 0.34" fovy="75"/>' if cameras else "")
+    # behind the palm (the fingers are 6 cm wide), looking down and ahead past them
+    cam = (f'<camera name="wrist" pos="0 -0.08 0.0" xyaxes="1 0 0 0 0.94 0.34" fovy="75"/>' if cameras else "")
     return f"""
     <body name="{prefix}_mount" pos="{_v(home)}">
       <joint name="{prefix}_x" type="slide" axis="1 0 0" range="-0.4 0.4" damping="5"/>

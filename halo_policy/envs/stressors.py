@@ -78,7 +78,8 @@ class StressedEnv:
         self.rng = np.random.default_rng(0)
         m = env.model
         self._light = (m.vis.headlight.diffuse.copy(), m.vis.headlight.ambient.copy())
-        self._table = m.geom("table").id  # every scene has one (envs/scene.py)
+        # every scene has a table top, in pieces around a chute's hole (envs/scene.py)
+        self._table = [g for g in range(m.ngeom) if m.geom(g).name.rstrip("0123456789") == "table"]
         self._table_rgba = m.geom_rgba[self._table].copy()
         self._free = [m.body(n).jntadr[0] for n in env.task.annotated_objects()
                       if m.body(n).jntnum and m.jnt_type[m.body(n).jntadr[0]] == 0]  # free joints
@@ -127,7 +128,7 @@ class StressedEnv:
         m.vis.headlight.diffuse[:] = np.clip(self._light[0] * factor, 0, 1)
         m.vis.headlight.ambient[:] = np.clip(self._light[1] * factor, 0, 1)
         tint = self.rng.uniform(-s, s, 3)
-        m.geom_rgba[self._table, :3] = np.clip(self._table_rgba[:3] + tint, 0, 1)
+        m.geom_rgba[self._table, :3] = np.clip(self._table_rgba[:, :3] + tint, 0, 1)
 
     def _restore(self) -> None:
         m = self.env.model

@@ -12,13 +12,15 @@ from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
 from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
 
-PURPLE, GREEN, BIN_RGBA = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1), (0.45, 0.32, 0.22, 1)
-BIN_HALF, WALL_H = 0.095, 0.145  # inner half width; walls tall enough to hide the contents from the front
-SLOTS = [(x, y) for y in (-0.055, 0.0, 0.055) for x in (-0.03, 0.03)]  # in the bin; fingers close along x
-RELEASE_Z, CARRY_Z = 0.085, 0.27  # block centre when let go (above stored blocks), palm height over walls
+PURPLE, GREEN = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1)
+# the 'bin' is a chute (scene.add_chute): what the partner and the robot drop in falls under the table,
+# out of every camera's view, so how many went in must be remembered
+BIN_XY = (0.14, 0.08)
+RELEASE_Z, CARRY_Z = 0.08, 0.16  # block centre when let go over the hole; palm height when carrying
 PARTNER_LIFT_Z, PICK_Z = 0.24, 0.14  # the partner's carrying height; the robot's over its own pile
 MAX_PILE = 5
-PILE_CELLS = [(x, y) for x in (-0.30, -0.21, -0.12) for y in (-0.22, -0.14, -0.06)]
+# the robot's pile: grid cells sc.GRASP_CLEARANCE apart, no jitter, one block (or the green one) each
+PILE_CELLS = [(x, y) for x in (-0.32, -0.19) for y in (-0.22, -0.09, 0.04)]
 PARTNER_HOME = np.array([0.40, 0.20, 0.30])  # its mount; it reaches x 0.0 .. 0.8
 PARK = np.array([0.62, 0.20, 0.32])  # out of both cameras' views, like its supply on the shelf
 SUPPLY_X, SUPPLY_Y = 0.62, (0.10, 0.20, 0.30)
@@ -32,7 +34,9 @@ class CollabStoreConfig:
     pile_size: tuple[int, int] = (3, 5)  # the robot's purple blocks, drawn per episode
     partner_delay: tuple[int, int] = (0, 5)  # steps before the partner starts
     partner_pause: tuple[int, int] = (0, 4)  # steps the partner rests after each block
-    robot_wait: tuple[int, int] = (0, 4)  # steps the robot idles after the partner has gone
+    # steps the robot idles after the partner has gone: the partner's last block went in further back
+    # than the local layers' window (64 control steps)
+    robot_wait: tuple[int, int] = (56, 72)
     max_steps: int = 800
     # training split with a spurious cue: with this probability the green block starts in pile cell
     # number P (the partner's count), elsewhere otherwise (docs/conditions.md); 0: a random cell
@@ -42,7 +46,7 @@ class CollabStoreConfig:
         check_positive(self, "max_steps")
         check_probability(self, "spurious")
         if not 2 <= self.total <= 3:
-            raise ValueError(f"total must be 2 or 3 (the bin holds six blocks), got {self.total}")
+            raise ValueError(f"total must be 2 or 3 (the partner's supply holds three blocks), got {self.total}")
         if not self.total - 1 <= self.pile_size[0] <= self.pile_size[1] <= MAX_PILE:
             raise ValueError(f"pile_size must be a (low, high) pair in [{self.total - 1}, {MAX_PILE}], "
                              f"got {self.pile_size}")
@@ -66,7 +70,7 @@ class CollabStore(Task):
         scene.bodies.append('<body name="shelf" pos="0.64 0.2 -0.02"><geom name="shelf" type="box" '
                             'size="0.14 0.22 0.02" rgba="0.5 0.45 0.4 1"/></body>')  # beside the table
         scene.add_gripper("partner", PARTNER_HOME, cameras=False)
-        scene.add_bin("bin", (0.12, 0.06, 0), BIN_HALF, WALL_H, BIN_RGBA)
+        scene.add_chute("bin", BIN_XY, sc.CHUTE_HALF)
         for i in range(self.config.total):
             scene.add_cube(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF), PURPLE)
         for j in range(MAX_PILE):
@@ -79,12 +83,11 @@ class CollabStore(Task):
 
     def initialize_episode(self, rng: np.random.Generator) -> None:
         env, c = self.env, self.config
-        self.bin_xy = np.array([rng.uniform(0.1, 0.16), rng.uniform(0.02, 0.1)])
-        env.model.body_pos[env.model.body("bin").id][:2] = self.bin_xy  # the fixed layout
+        self.bin_xy = np.asarray(BIN_XY)
         P = int(rng.integers(1, c.total + 1))
         self.hidden = {"partner_blocks": P, "total": c.total}
         for i in range(c.total):
-            env.set_free_body(f"pblock{i}", (SUPPLY_X + rng.uniform(-0.02, 0.02), SUPPLY_Y[i], sc.CUBE_HALF))
+            env.set_free_body(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF))
         n = int(rng.integers(c.pile_size[0], c.pile_size[1] + 1))
         cells = rng.permutation(len(PILE_CELLS))[: n + 1]
         if c.spurious:  # the green block (last) goes to cell P - 1, or away from it
@@ -95,7 +98,7 @@ class CollabStore(Task):
         self.purples = [f"pblock{i}" for i in range(c.total)] + self.pile
         for k, body in enumerate(self.pile + ["green"]):
             x, y = PILE_CELLS[cells[k]]
-            env.set_free_body(body, (x + rng.uniform(-0.01, 0.01), y + rng.uniform(-0.01, 0.01), sc.CUBE_HALF))
+            env.set_free_body(body, (x, y, sc.CUBE_HALF))
         for j in range(n, MAX_PILE):  # unused this episode
             env.park(f"rblock{j}", slot=j)
         # the partner starts parked, fingers open
@@ -106,8 +109,7 @@ class CollabStore(Task):
             d.qpos[env.model.joint(f"partner_finger_{s}").qposadr[0]] = -sc.FINGER_OPEN
         self.p_set, self.p_grip = PARK.copy(), -1.0
         self._drive_partner()
-        order = rng.permutation(len(SLOTS))
-        self.partner = self.partner_script(rng, [SLOTS[k] for k in order[:P]])
+        self.partner = self.partner_script(rng, P)
         self.partner_done, self.stored = False, set()
 
     def instruction(self) -> str:
@@ -136,17 +138,17 @@ class CollabStore(Task):
         for _ in range(steps):
             yield
 
-    def partner_script(self, rng, slots):
+    def partner_script(self, rng, count: int):
         c = self.config
         speed = rng.uniform(1.0, 1.3)
         yield from self._grip(-1.0, int(rng.integers(c.partner_delay[0], c.partner_delay[1] + 1)))
-        for i, (sx, sy) in enumerate(slots):
+        for i in range(count):
             x, y, _ = self.env.body_pos(f"pblock{i}")
             yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
             yield from self._goto((x, y, sc.PALM_MIN_Z), speed * 0.8)
             yield from self._grip(1.0, 5)
             yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
-            bx, by = self.bin_xy + (sx, sy)
+            bx, by = self.bin_xy + rng.uniform(-0.01, 0.01, 2)
             yield from self._goto((bx, by, PARTNER_LIFT_Z), speed, tol=0.006)
             yield from self._goto((bx, by, RELEASE_Z + sc.GRASP_Z_ABOVE), speed * 0.8)
             yield from self._grip(-1.0, 4)
@@ -162,8 +164,7 @@ class CollabStore(Task):
 
     # --- bookkeeping -----------------------------------------------------------------------------
     def in_bin(self, body: str) -> bool:
-        p = self.env.body_pos(body)
-        return bool(np.all(np.abs(p[:2] - self.bin_xy) < BIN_HALF) and p[2] < 0.05)
+        return sc.in_chute(self.env.body_pos(body), self.bin_xy)
 
     def purple_in_bin(self) -> int:
         return sum(self.in_bin(b) for b in self.purples)
@@ -204,22 +205,18 @@ class CollabStore(Task):
         return cell == self.hidden["partner_blocks"] - 1
 
     def cue_visible(self, pixels) -> bool:
-        # how many are in: the partner's blocks seen (carried, or stored and seen from above), or
-        # any purple block seen lying in the bin; the supply and the partner stay out of view
-        seen = [f"pblock{i}" for i in range(self.config.total)] + [b for b in self.pile if b in self.stored]
+        # how many are in: the partner's blocks seen (carried, or going in), or any purple block seen
+        # going in (over the hole or down the chute); the supply and the partner park out of view
+        going_in = [b for b in self.pile if b in self.stored or sc.over_hole(self.env.body_pos(b), self.bin_xy)]
+        seen = [f"pblock{i}" for i in range(self.config.total)] + going_in
         return bool(any(pixels[b].sum() > 0 for b in seen))
 
     def guess_hidden(self, rng: np.random.Generator) -> dict:
         return {"partner_blocks": int(rng.integers(1, self.config.total + 1)), "total": self.config.total}
 
-    def free_slot(self) -> np.ndarray:
-        """The first bin slot no block lies in (read from the scene, like any placing skill would)."""
-        taken = [self.env.body_pos(b)[:2] for b in self.purples + ["green"] if self.in_bin(b)]
-        for s in SLOTS:
-            xy = self.bin_xy + s
-            if all(np.linalg.norm(xy - t) > 0.025 for t in taken):
-                return np.array([*xy, RELEASE_Z])
-        return np.array([*self.bin_xy, RELEASE_Z + 0.04])  # full: drop on top
+    def drop_point(self) -> np.ndarray:
+        """Where a carried block is let go: over the hole's centre."""
+        return np.array([*self.bin_xy, RELEASE_Z])
 
     def make_expert(self, rng, reactive: bool = False):
         return CollabStoreExpert(self.env, rng, reactive)
@@ -234,14 +231,6 @@ class CollabStoreExpert(ScriptedExpert):
         yield from self.wander(self.rng.integers(c.robot_wait[0], c.robot_wait[1] + 1), LEFT_LOW, LEFT_HIGH)
         self.mark_decision()  # purple or green first: how many did the partner store?
         for body in task.pile[: max(0, c.total - self.belief["partner_blocks"])] + ["green"]:
-            yield from self.clear_bin()
             yield from self.grasp_body(body, lift_z=PICK_Z)
-            yield from self.release_at(task.free_slot(), lift_z=CARRY_Z)
+            yield from self.release_at(task.drop_point(), lift_z=CARRY_Z)
         yield from self.hold(3)
-
-    def clear_bin(self):
-        """From above the bin, first get left of its walls (fingers included) while still high."""
-        hand = self.env.hand_pos()
-        exit_x = self.task.bin_xy[0] - BIN_HALF - 0.085  # the left wall's outside, plus the open fingers
-        if hand[0] > exit_x:
-            yield from self.move_to((exit_x, hand[1], CARRY_Z), tol=0.03)

@@ -26,10 +26,16 @@ TYPICAL_PRESS_STEPS = 18  # from the end of the start delay to the on press regi
 @dataclass(frozen=True)
 class HeatStoveConfig:
     durations: tuple[int, ...] = (4, 6, 8)  # T, the minutes to heat, drawn per episode
-    minute_steps: int = 12  # control steps per 'minute' (600 = real minutes at 10 Hz)
-    start_delay: tuple[int, int] = (10, 60)  # steps the robot wanders before turning the stove on
-    tolerance: int = 4  # the heating may be off by this many steps
-    max_steps: int = 320
+    # control steps per 'minute' (600 = real minutes at 10 Hz); at 24 the shortest heating (4 minutes)
+    # outlasts the local layers' window (64 control steps), so when the stove went on is remembered
+    minute_steps: int = 24
+    # steps the robot wanders before turning the stove on: wide, so that guessing the on step stays
+    # near chance (~0.15 at +-8 steps of 100)
+    start_delay: tuple[int, int] = (10, 110)
+    # the heating may be off by this many steps: a window of 17, wider than one query stride (8), so a
+    # policy queried every stride can hit it
+    tolerance: int = 8
+    max_steps: int = 400
     # training split with a spurious cue: with this probability the expert turns the stove on after
     # the shortest start delay, so the clock alone tells when to turn it off (docs/conditions.md)
     spurious: float = 0.0
@@ -178,6 +184,7 @@ class HeatStoveExpert(ScriptedExpert):
     def push(self, at: int | None = None):
         """Press the button down with closed fingers from just above it, landing at step `at` if given."""
         hover = self.task.hover_pos()
+        hover[:2] = self.aimed(*hover[:2])
         yield from self.set_grip(CLOSED, 1)
         yield from self.move_to(hover + (0, 0, 0.03), tol=0.01, speed=max(self.style.speed, 0.8))
         yield from self.move_to(hover, tol=0.005, jitter=False)

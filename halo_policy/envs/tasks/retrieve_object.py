@@ -19,7 +19,7 @@ COVER_HALF, COVER_HEIGHT, KNOB_HALF = 0.036, 0.07, 0.015
 KNOB_GRASP_Z = COVER_HEIGHT + 0.087 - sc.GRASP_Z_ABOVE
 RAISED_Z = 0.10  # covers hover this high while the target is shown
 SLOT_Y, ASIDE_DY = 0.06, 0.13
-GOAL_XY, GOAL_RADIUS = (0.0, -0.16), 0.05
+GOAL_XY, GOAL_RADIUS = (0.0, -0.16), 0.065  # a block let go 3 cm off in x and y still rests on it
 CORNER_X, CORNER_Y = 0.26, -0.2  # where distractors not under a cover lie
 
 
@@ -28,9 +28,11 @@ class RetrieveObjectConfig:
     num_slots: int = 2  # K places the target may be hidden
     show_steps: int = 15  # covers raised, target visible, robot still
     lower_steps: int = 12
-    delay_steps: tuple[int, int] = (20, 40)  # time between hiding and retrieving, drawn per episode
+    # time between hiding and retrieving, drawn per episode: the target was last seen further back than
+    # the local layers' window (64 control steps)
+    delay_steps: tuple[int, int] = (64, 80)
     max_distractors: int = 2
-    max_steps: int = 260
+    max_steps: int = 320
     # training split with a spurious cue: distractor 0 lies in the front corner on the target's side
     # with this probability, on the other side otherwise (docs/conditions.md); 0: the usual layout
     spurious: float = 0.0
@@ -97,13 +99,10 @@ class RetrieveObject(Task):
             elif free_slots and rng.random() < 0.5:
                 env.set_free_body(f"distractor{j}", (self.slot_x[free_slots.pop()], SLOT_Y, sc.CUBE_HALF))
             else:
-                x, y = corners[j % 2]
-                env.set_free_body(f"distractor{j}", (x + rng.uniform(-0.03, 0.03), y + rng.uniform(-0.03, 0.03),
-                                                     sc.CUBE_HALF))
+                env.set_free_body(f"distractor{j}", (*corners[j % 2], sc.CUBE_HALF))
         if self.config.spurious:
             side = np.sign(self.slot_x[slot]) * (1 if rng.random() < self.config.spurious else -1)
-            x, y = CORNER_X * side + rng.uniform(-0.03, 0.03), CORNER_Y + rng.uniform(-0.03, 0.03)
-            env.set_free_body("distractor0", (x, y, sc.CUBE_HALF))
+            env.set_free_body("distractor0", (CORNER_X * side, CORNER_Y, sc.CUBE_HALF))
         self.lower_end = self.config.show_steps + self.config.lower_steps
         self.lifted: int | None = None
         self.uncovered = self.target_lifted = self.target_at_goal = False  # milestones after the lift

@@ -15,15 +15,12 @@ from halo_policy.envs.tasks.common import (DISTRACTOR_COLOURS, check_positive, c
 
 BLOCK_RGBA = (0.85, 0.1, 0.1, 1)
 PLATE_COLOURS = DISTRACTOR_COLOURS + [(0.2, 0.6, 0.25, 1), (0.95, 0.55, 0.7, 1)]
-PLATE_RADIUS, PLATE_H, PLATE_Y = 0.05, 0.004, -0.07
-SLOT_JITTER = (0.015, 0.02)  # x, y jitter of each plate around its slot
-# the sink's walls stand 10 cm from its centre: an open finger (5.5 cm travel, 6 mm thick) meets them
-# only for a block dropped more than ~3.9 cm off (at 7 cm with 4.5 cm travel, ~2.2 cm; docs/failures.md)
-SINK_XY, SINK_HALF, SINK_WALL_H = (0.0, 0.17), 0.10, 0.03
-# wider and longer-opening fingers than the other tasks': the scripted grasp succeeds with the hand up
-# to ~2.5 cm off the block in x and in y (~1.5 and ~2 cm with the shared fingers), so that the task's
-# failures are its memory's more than its localisation's (docs/failures.md)
-FINGER_OPEN, FINGER_HALF_WIDTH = 0.055, 0.02
+# plates stand on fixed slots (which plate on which slot, and their colours, are drawn): wide enough
+# that a block let go 3 cm off in x and y still rests on the plate
+PLATE_RADIUS, PLATE_H, PLATE_Y = 0.065, 0.004, -0.07
+# v1's sink is a flat mat without walls: the grasp in the sink meets no wall, however far off it is
+# aimed (v0's walls stopped an open finger for a block dropped a few cm off; docs/failures.md)
+SINK_XY, SINK_RADIUS = (0.0, 0.17), 0.11
 SINK_FLOOR_Z = 0.004
 CARRY_Z = 0.14  # palm height when carrying: clears the sink's low walls
 # the block's centre counts as lifted 2.6 cm above its resting height: carried at CARRY_Z it rides at
@@ -35,8 +32,10 @@ REST_Z, LIFTED_Z, REST_SPEED = 0.035, 0.05, 0.03
 class ReturnToContainerConfig:
     num_plates: int = 3  # K plates the block may come from
     hold_steps: tuple[int, int] = (3, 8)  # robot still at the start, drawn per episode
-    delay_steps: tuple[int, int] = (20, 40)  # wandering while the block sits in the sink
-    max_steps: int = 260
+    # wandering while the block sits in the sink: with the carry and the grasp, the block was last seen
+    # on its plate further back than the local layers' window (64 control steps)
+    delay_steps: tuple[int, int] = (40, 60)
+    max_steps: int = 300
     # training split with a spurious cue: the source plate is the leftmost one with this probability,
     # another plate otherwise (docs/conditions.md); 0: the plate is drawn independently of the layout
     spurious: float = 0.0
@@ -51,7 +50,7 @@ class ReturnToContainerConfig:
 
 QUICK = ReturnToContainerConfig()
 # paper: ~512 steps, i.e. ~64 memory strides
-PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(355, 415), max_steps=700)
+PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(355, 415), max_steps=740)
 
 
 @register_task("ReturnToContainer-v0", ReturnToContainerConfig, {"quick": QUICK, "paper": PAPER})
@@ -63,11 +62,10 @@ class ReturnToContainer(Task):
 
     def build(self, scene: sc.Scene) -> None:
         K = self.config.num_plates
-        scene.finger_open, scene.finger_half_width = FINGER_OPEN, FINGER_HALF_WIDTH
         self.slot_x = np.linspace(-0.17, 0.17, K) if K <= 3 else np.linspace(-0.24, 0.24, K)
         for i, x in enumerate(self.slot_x):
             scene.add_pad(f"plate{i}", (x, PLATE_Y, 0), PLATE_RADIUS, PLATE_COLOURS[i], height=PLATE_H)
-        scene.add_bin("sink", (*SINK_XY, 0), SINK_HALF, SINK_WALL_H, (0.7, 0.72, 0.75, 1))
+        scene.add_pad("sink", (*SINK_XY, 0), SINK_RADIUS, (0.7, 0.72, 0.75, 1), height=SINK_FLOOR_Z)
         scene.add_cube("block", (0, PLATE_Y, PLATE_H + sc.CUBE_HALF), BLOCK_RGBA)
 
     def annotated_objects(self) -> list[str]:
@@ -79,12 +77,11 @@ class ReturnToContainer(Task):
         colours = rng.choice(len(PLATE_COLOURS), size=K, replace=False)
         self.plate_xy = np.zeros((K, 2))
         for i in range(K):
-            xy = (self.slot_x[slots[i]], PLATE_Y) + rng.uniform(-1, 1, 2) * SLOT_JITTER
+            xy = np.array((self.slot_x[slots[i]], PLATE_Y))
             self.plate_xy[i] = xy
             env.model.body_pos[env.model.body(f"plate{i}").id] = (*xy, 0)
             env.set_rgba(f"plate{i}", PLATE_COLOURS[colours[i]])
-        self.sink_xy = np.asarray(SINK_XY) + rng.uniform(-1, 1, 2) * (0.05, 0.015)
-        env.model.body_pos[env.model.body("sink").id] = (*self.sink_xy, 0)
+        self.sink_xy = np.asarray(SINK_XY)
         source = int(rng.integers(K))
         if self.config.spurious:
             leftmost = int(np.argmin(self.plate_xy[:, 0]))
@@ -92,9 +89,7 @@ class ReturnToContainer(Task):
             source = leftmost if rng.random() < self.config.spurious else int(others[rng.integers(len(others))])
         # the plate's index names no colour or place (both are drawn per episode); its slot does
         self.hidden = {"source_plate": source, "num_plates": K, "source_slot": int(slots[source])}
-        start = self.plate_xy[source] + rng.uniform(-0.012, 0.012, 2)
-        yaw = rng.uniform(-0.3, 0.3)
-        env.set_free_body("block", (*start, PLATE_H + sc.CUBE_HALF), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
+        env.set_free_body("block", (*self.plate_xy[source], PLATE_H + sc.CUBE_HALF))  # centred, no yaw
         self.phase = 0  # 0 on its plate, 1 carried, 2 in the sink, 3 carried back, 4 placed
         self.placed: int | None = None
 
@@ -108,7 +103,7 @@ class ReturnToContainer(Task):
         return next((i for i, xy in enumerate(self.plate_xy) if in_disc(pos, xy, PLATE_RADIUS)), None)
 
     def _in_sink(self, pos) -> bool:
-        return bool(np.all(np.abs(pos[:2] - self.sink_xy) < SINK_HALF) and pos[2] < REST_Z + SINK_FLOOR_Z)
+        return in_disc(pos, self.sink_xy, SINK_RADIUS) and bool(pos[2] < REST_Z + SINK_FLOOR_Z)
 
     def after_step(self, step: int) -> None:
         pos = self.env.body_pos("block")
@@ -171,12 +166,12 @@ class ReturnToContainerExpert(ScriptedExpert):
         task, c = self.task, self.task.config
         yield from self.hold(self.rng.integers(c.hold_steps[0], c.hold_steps[1] + 1))
         yield from self.grasp_body("block", lift_z=CARRY_Z)
-        drop = task.sink_xy + self.rng.uniform(-0.015, 0.015, 2)
+        drop = task.sink_xy + self.rng.uniform(-0.02, 0.02, 2)
         yield from self.release_at((*drop, SINK_FLOOR_Z + sc.CUBE_HALF + 0.005), lift_z=CARRY_Z)
         yield from self.wander(self.rng.integers(c.delay_steps[0], c.delay_steps[1] + 1))
         yield from self.grasp_body("block", lift_z=CARRY_Z)
         self.mark_decision()
         plate = self.belief["source_plate"]
-        goal = task.plate_xy[plate] + self.rng.uniform(-0.012, 0.012, 2)
+        goal = task.plate_xy[plate] + self.rng.uniform(-0.008, 0.008, 2)
         yield from self.release_at((*goal, PLATE_H + sc.CUBE_HALF + 0.004), lift_z=CARRY_Z)
         yield from self.hold(3)

@@ -12,27 +12,30 @@ from halo_policy.envs.experts import OPEN, ScriptedExpert, Skill
 from halo_policy.envs.registry import register_task
 from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges
 
-BIN_XY, BIN_HALF, BIN_WALL_H, BIN_FLOOR_Z = (0.19, 0.2), 0.075, 0.10, 0.004
-BIN_RGBA = (0.42, 0.42, 0.46, 1)
-BUTTON_XY, BUTTON_RGBA = (-0.21, -0.1), (0.85, 0.15, 0.15, 1)
-CUBE_AREA = ((-0.06, -0.21), (0.3, 0.07))  # (x, y) low and high corners of the start area
-MIN_SPACING = 0.09  # between cube centres: an open finger never touches a neighbour
-DROP_SPOTS = np.array([(-0.03, -0.03), (0.03, -0.03), (-0.03, 0.03), (0.03, 0.03)])
-CARRY_Z = 0.20  # palm height with a block: fingertips clear the bin's tall walls
-DROP_PALM_Z = BIN_WALL_H + 0.012 + 0.006  # the palm's underside just above the walls
-PART_OPEN = -0.55  # gripper command for a finger gap of ~7 cm: the block falls, the fingers miss the walls
-# after storing, the hand waits over the front of the table, where the walls hide the bin's floor
+# the 'bin' is a chute (scene.add_chute): a block let go over its hole falls under the table, where
+# no camera sees it, so the count stored must be remembered, not looked up
+BIN_XY = (0.19, 0.2)
+BUTTON_XY, BUTTON_RGBA = (-0.22, -0.1), (0.85, 0.15, 0.15, 1)
+# the blocks start on grid cells sc.GRASP_CLEARANCE apart (no jitter, no yaw): an open finger 3 cm off
+# never touches a neighbour, and the hole and the button stay clear too
+CELLS = [(x, y) for y in (-0.21, -0.08, 0.05) for x in (-0.06, 0.07, 0.2, 0.33)]
+CARRY_Z = 0.16  # palm height with a block
+DROP_PALM_Z = 0.13  # let go here: the block's bottom ~6 cm over the hole
+# after storing, the hand waits over the front of the table
 WAIT_LOW, WAIT_HIGH = (-0.12, -0.14, 0.15), (0.12, -0.03, 0.20)
-CYCLE_EST, PRESS_EST = 75, 40  # steps of one pick-and-store cycle and of the press, for pacing
+CYCLE_EST, PRESS_EST = 60, 40  # steps of one pick-and-store cycle and of the press, for pacing
 
 
 @dataclass(frozen=True)
 class StoreNObjectsConfig:
     # N, drawn per episode; N >= 2 so that a wrong guess of M always stops early or late
-    num_to_store: tuple[int, ...] = (2, 3)
-    extra_objects: tuple[int, ...] = (1, 2)  # M - N, drawn per episode
+    # quick: N = 2 always, two grasps per episode; the memory question is M, which 1-3 extra blocks hide
+    num_to_store: tuple[int, ...] = (2,)
+    extra_objects: tuple[int, ...] = (1, 2, 3)  # M - N, drawn per episode
     hold_steps: tuple[int, int] = (2, 5)  # robot still at the start
-    gap_steps: tuple[int, int] = (2, 8)  # wandering after each stored block, before deciding
+    # wandering after each stored block, before deciding: longer than the local layers' window
+    # (64 control steps at either preset), so the last store is remembered, not seen in the recent past
+    gap_steps: tuple[int, int] = (68, 80)
     target_steps: int = 0  # if > 0, gaps are stretched so the expert's episode lasts about this long
     max_steps: int = 600
     # training split with a spurious cue: with this probability there is no extra block, so the table
@@ -46,8 +49,8 @@ class StoreNObjectsConfig:
             raise ValueError(f"num_to_store must be a non-empty tuple of counts >= 1, got {self.num_to_store}")
         if not self.extra_objects or min(self.extra_objects) < 1:
             raise ValueError(f"extra_objects must be a non-empty tuple of counts >= 1, got {self.extra_objects}")
-        if max(self.num_to_store) + max(self.extra_objects) > 8:
-            raise ValueError("num_to_store + extra_objects must be at most 8 blocks, got "
+        if max(self.num_to_store) + max(self.extra_objects) > len(CELLS):
+            raise ValueError(f"num_to_store + extra_objects must be at most {len(CELLS)} blocks, got "
                              f"{max(self.num_to_store) + max(self.extra_objects)}")
         check_ranges(self, "hold_steps", "gap_steps")
         if self.target_steps < 0:
@@ -58,21 +61,21 @@ class StoreNObjectsConfig:
         return max(self.num_to_store) + max(self.extra_objects)
 
 
-QUICK = StoreNObjectsConfig()
+QUICK = StoreNObjectsConfig(max_steps=500)
 # paper: ~2048 steps, i.e. ~256 memory strides and ~768 entries with 2 cameras and actions
 PAPER = StoreNObjectsConfig(num_to_store=(2, 3, 4), extra_objects=(1, 2, 3), hold_steps=(10, 20),
-                            gap_steps=(20, 40), target_steps=2048, max_steps=2900)
+                            gap_steps=(68, 90), target_steps=2048, max_steps=2900)
 
 
 @register_task("StoreNObjects-v0", StoreNObjectsConfig, {"quick": QUICK, "paper": PAPER})
 class StoreNObjects(Task):
-    """Counting memory: store N of M identical blocks in an opaque bin, then press the button."""
+    """Counting memory: drop N of M identical blocks into a chute that hides them, then press the button."""
 
     name = "StoreNObjects-v0"
     memory_type = "counting"
 
     def build(self, scene: sc.Scene) -> None:
-        scene.add_bin("bin", (*BIN_XY, 0), BIN_HALF, BIN_WALL_H, BIN_RGBA)
+        scene.add_chute("bin", BIN_XY, sc.CHUTE_HALF)
         scene.add_button("button", (*BUTTON_XY, 0), BUTTON_RGBA)
         for j in range(self.config.max_objects):
             scene.add_cube(f"cube{j}", (0.3, 0.3 - 0.05 * j, sc.CUBE_HALF), DISTRACTOR_COLOURS[0])
@@ -87,34 +90,19 @@ class StoreNObjects(Task):
         if c.spurious and rng.random() < c.spurious:
             M = N
         self.hidden = {"num_objects": M, "num_to_store": N}
-        self.bin_xy = np.asarray(BIN_XY) + rng.uniform(-1, 1, 2) * (0.03, 0.01)
-        env.model.body_pos[env.model.body("bin").id] = (*self.bin_xy, 0)
-        self.button_xy = np.asarray(BUTTON_XY) + rng.uniform(-1, 1, 2) * (0.03, 0.05)
-        env.model.body_pos[env.model.body("button_base").id] = (*self.button_xy, 0)
+        self.bin_xy, self.button_xy = np.asarray(BIN_XY), np.asarray(BUTTON_XY)
         self.button_qadr = env.model.joint("button_joint").qposadr[0]
         colour = DISTRACTOR_COLOURS[int(rng.integers(len(DISTRACTOR_COLOURS)))]
-        xy = self._scatter(rng, M)
+        cells = rng.permutation(len(CELLS))[:M]
         for j in range(c.max_objects):
             env.set_rgba(f"cube{j}", colour)
             if j < M:
-                yaw = rng.uniform(-0.4, 0.4)
-                env.set_free_body(f"cube{j}", (*xy[j], sc.CUBE_HALF), (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
+                env.set_free_body(f"cube{j}", (*CELLS[cells[j]], sc.CUBE_HALF))
             else:
                 env.park(f"cube{j}", slot=j)
         self.cubes = [f"cube{j}" for j in range(M)]
         self.stored: set[str] = set()
         self.pressed_count: int | None = None  # blocks in the bin when the button went down
-
-    @staticmethod
-    def _scatter(rng, n: int) -> list[np.ndarray]:
-        while True:  # rejection sampling; the area holds many more than 8 blocks at this spacing
-            pts: list[np.ndarray] = []
-            for _ in range(200):
-                p = rng.uniform(*CUBE_AREA)
-                if all(np.linalg.norm(p - q) >= MIN_SPACING for q in pts):
-                    pts.append(p)
-                    if len(pts) == n:
-                        return pts
 
     def instruction(self) -> str:
         n = self.hidden["num_to_store"]
@@ -122,8 +110,7 @@ class StoreNObjects(Task):
 
     # --- scene state ---------------------------------------------------------------------------
     def in_bin(self, name: str) -> bool:
-        pos = self.env.body_pos(name)
-        return bool(np.all(np.abs(pos[:2] - self.bin_xy) < BIN_HALF) and pos[2] < BIN_WALL_H)
+        return sc.in_chute(self.env.body_pos(name), self.bin_xy)
 
     def on_table(self) -> list[str]:
         """Blocks still out on the table (what the robot can see without remembering)."""
@@ -164,8 +151,10 @@ class StoreNObjects(Task):
         return self.hidden["num_objects"] == self.hidden["num_to_store"]
 
     def cue_visible(self, pixels) -> bool:
-        # how many are stored: seen only while some block inside the bin is in view
-        return any(pixels[n].sum() > 0 for n in self.cubes if self.in_bin(n))
+        # how many are stored: seen only while a block going in (over the hole, or sliding down the
+        # chute before the table hides it) is in view
+        return any(pixels[n].sum() > 0 for n in self.cubes
+                   if self.in_bin(n) or sc.over_hole(self.env.body_pos(n), self.bin_xy))
 
     def guess_hidden(self, rng: np.random.Generator) -> dict:
         N = self.hidden["num_to_store"]  # given by the instruction; the initial count is guessed
@@ -190,22 +179,18 @@ class StoreNObjectsExpert(ScriptedExpert):
             if not remaining or (stored and M - len(remaining) >= N):
                 break
             yield from self.grasp_body(remaining[self.rng.integers(len(remaining))], lift_z=CARRY_Z)
-            spot = task.bin_xy + DROP_SPOTS[stored % 4] + self.rng.uniform(-0.005, 0.005, 2)
-            yield from self.drop_into(spot)
+            yield from self.drop_into(task.bin_xy + self.rng.uniform(-0.01, 0.01, 2))
             stored += 1
         yield from self.press("button")
         yield from self.hold(3)
 
     def drop_into(self, xy) -> Skill:
-        """Lower the held block into the bin, palm just above the walls, and open the fingers only
-        part way, so they stay clear of the walls; the block drops ~5 cm onto the floor."""
+        """Let the held block fall into the chute from a few centimetres over its hole."""
+        xy = self.aimed(*xy)
         yield from self.move_to((*xy, CARRY_Z), tol=0.008)
-        yield from self.move_to((*xy, DROP_PALM_Z), tol=0.006, jitter=False, speed=0.6, max_steps=40)
-        yield from self.set_grip(PART_OPEN, 3)
+        yield from self.move_to((*xy, DROP_PALM_Z), tol=0.006, jitter=False, speed=0.6, max_steps=30)
+        yield from self.set_grip(OPEN, 4)
         yield from self.move_to((*xy, CARRY_Z), tol=0.015, jitter=False)
-        # out over the front wall before going down, or the fingers catch on it
-        self.grip = OPEN
-        yield from self.move_to((xy[0], self.task.bin_xy[1] - BIN_HALF - 0.05, CARRY_Z), tol=0.02)
         yield from self.pause()
 
     def _gap(self, stored: int, planned: int) -> int:
