@@ -21,8 +21,8 @@ from halo_policy.envs import make_env, task_ids
 from halo_policy.envs.rollout import MEMORY_STRIDE, run_expert
 
 ENTRIES_PER_STRIDE = 3  # two cameras + the actions
-DESIGN_ENTRIES = {"RetrieveObject-v0": 192, "ReturnToContainer-v0": 192, "StoreNObjects-v0": 768,
-                  "HeatStove-v0": 768, "CollabStore-v0": 768}
+DESIGN_ENTRIES = {"RetrieveObject-v1": 192, "ReturnToContainer-v1": 192, "StoreNObjects-v1": 768,
+                  "HeatStove-v1": 768, "CollabStore-v1": 768}
 
 
 def main() -> None:

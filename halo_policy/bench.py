@@ -61,13 +61,17 @@ class BenchSpec:
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
 
     def __post_init__(self):
-        from halo_policy.envs import task_ids
+        from halo_policy.envs import get_spec, task_ids
+        from halo_policy.envs.registry import REMOVED_TASKS
         from halo_policy.models.registry import policy_names
         from halo_policy.stages import fill_from_preset, parse_policy
 
         fill_from_preset(self, BENCH_PRESETS)
         self.out = Path(self.out)
         self.tasks = list(self.tasks) or task_ids()
+        for t in self.tasks:
+            if t in REMOVED_TASKS:
+                get_spec(t)  # raises, naming the v1 successor
         unknown = sorted(set(self.tasks) - set(task_ids()))
         if unknown:
             raise ValueError(f"unknown task(s) {unknown}; known: {', '.join(task_ids())}")
@@ -262,7 +266,7 @@ def _table(results: dict, policies: list[str], condition: str) -> list[str]:
     from halo_policy.envs import get_spec
 
     tasks = results["tasks"]
-    head = ["method", *(f"{t.removesuffix('-v0')} ({get_spec(t).memory_type})" for t in tasks), "average",
+    head = ["method", *(f"{t.removesuffix('-v1')} ({get_spec(t).memory_type})" for t in tasks), "average",
             "decision acc.", "memory fail", "manip. fail"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in policies:
@@ -283,7 +287,7 @@ def _epochs_table(results: dict, policies: list[str], condition: str) -> list[st
     """Epochs each cell trained (mean over seeds): under a time cap a slower machine or a heavier
     policy trains fewer, which the success columns alone do not show."""
     tasks = results["tasks"]
-    lines = ["| method | " + " | ".join(t.removesuffix("-v0") for t in tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
+    lines = ["| method | " + " | ".join(t.removesuffix("-v1") for t in tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
     for p in policies:
         row = []
         for t in tasks:
@@ -341,7 +345,7 @@ def plot_results(results: dict, path: Path) -> Path:
         hi = [a["ci95"][1] - a["success"] if a else 0 for a in aggs]
         ax.bar(x + (i - (len(policies) - 1) / 2) * width, rates, width, yerr=[np.maximum(lo, 0), np.maximum(hi, 0)],
                capsize=2, label=p if len(conditions) == 1 else f"{p} ({c})")
-    ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
+    ax.set_xticks(x, [t.removesuffix("-v1") for t in tasks], rotation=15)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (95% CI)")
     ax.set_title(f"halo bench ({results['preset']}): {results['eval_episodes']} episodes per cell, "

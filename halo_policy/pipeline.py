@@ -63,10 +63,14 @@ def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
 
 def run_job(spec: JobSpec, say=print) -> dict[str, Any]:
     """Run (or resume) the whole job; writes OUT/report.json and OUT/report.png, returns the report."""
-    from halo_policy.envs import task_ids
+    from halo_policy.envs import get_spec, task_ids
+    from halo_policy.envs.registry import REMOVED_TASKS
     from halo_policy.data.store import write_json
 
     tasks = spec.tasks or task_ids()
+    for t in tasks:
+        if t in REMOVED_TASKS:
+            get_spec(t)  # raises, naming the v1 successor
     unknown = sorted(set(tasks) - set(task_ids()))
     if unknown:
         raise ValueError(f"unknown task(s) {unknown}; known: {', '.join(task_ids())}")
@@ -108,7 +112,7 @@ def plot_report(report: dict[str, Any], path: Path) -> Path:
         lo = [r - report["tasks"][t]["policies"][p]["ci95"][0] for t, r in zip(tasks, rates)]
         hi = [report["tasks"][t]["policies"][p]["ci95"][1] - r for t, r in zip(tasks, rates)]
         ax.bar(x + (i - (len(POLICIES) - 1) / 2) * width, rates, width, yerr=[lo, hi], capsize=3, label=p)
-    ax.set_xticks(x, [t.removesuffix("-v0") for t in tasks], rotation=15)
+    ax.set_xticks(x, [t.removesuffix("-v1") for t in tasks], rotation=15)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (95% CI)")
     ax.set_title(f"closed-loop success, {report['eval_episodes']} episodes per task\n"

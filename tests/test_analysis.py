@@ -16,7 +16,7 @@ from halo_policy.data.collect import CollectionSpec, collect
 from halo_policy.eval import runner
 from tests.test_eval import StandInBackbone, make_run
 
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 
 
 # --- the statistic -------------------------------------------------------------------------------
@@ -112,7 +112,7 @@ def test_drift_from_the_demonstrations_initial_states(stand_in_run, demos, tmp_p
     with pytest.raises(ValueError, match="HeatStove"):
         from halo_policy.analysis.drift import drift
 
-        drift(stand_in_run, task="HeatStove-v0", data=demos, progress=False)
+        drift(stand_in_run, task="HeatStove-v1", data=demos, progress=False)
 
 
 def _reach(selected: set[int], window: int, n_local: int) -> set[int]:

@@ -21,7 +21,7 @@ from halo_policy.train.loop import TrainSpec, train
 
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.25, "augment_copies": 0}
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +77,7 @@ def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
     the env: the same numbers, at every step of an expert episode."""
     from halo_policy.envs.rollout import run_expert
 
-    for task_id in ("StoreNObjects-v0", "HeatStove-v0", "RetrieveObject-v0", "ReturnToContainer-v0"):
+    for task_id in ("StoreNObjects-v1", "HeatStove-v1", "RetrieveObject-v1", "ReturnToContainer-v1"):
         env = make_env(task_id, "quick", render_every=10**9)
         run_expert(env, seed=5)
         live = [env.task.oracle_features(s) for s in range(0, env.step_count, 8)]
@@ -88,14 +88,14 @@ def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
         np.testing.assert_array_equal(np.stack(live), np.stack(stored))
         assert np.stack(live).shape[1] == ORACLE_DIM
         # counts and clocks move; a place does not
-        assert len({tuple(x) for x in live}) > 1 or task_id in ("RetrieveObject-v0", "ReturnToContainer-v0")
+        assert len({tuple(x) for x in live}) > 1 or task_id in ("RetrieveObject-v1", "ReturnToContainer-v1")
 
 
 def test_return_oracle_names_where_the_source_plate_stands():
     """A plate's index says neither its colour nor its place (both drawn per episode): the oracle gives
     the slot the source plate stands at, and refuses an episode that did not record it."""
     for seed in range(4):
-        env = make_env("ReturnToContainer-v0", "quick", render_every=10**9)
+        env = make_env("ReturnToContainer-v1", "quick", render_every=10**9)
         env.reset(seed=seed)
         task = env.task
         slot = int(np.argmax(task.oracle_features(0)))
@@ -104,7 +104,7 @@ def test_return_oracle_names_where_the_source_plate_stands():
         assert slot == nearest
     old = {k: v for k, v in task.hidden.items() if k != "source_slot"}
     with pytest.raises(ValueError, match="source_slot.*collect the demonstrations again"):
-        replay_task("ReturnToContainer-v0", "quick", old, []).oracle_features(0)
+        replay_task("ReturnToContainer-v1", "quick", old, []).oracle_features(0)
 
 
 def test_sentence_encoder_reproduces_all_minilm_l6_v2():

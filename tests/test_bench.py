@@ -14,7 +14,7 @@ from halo_policy.stages import parse_policy
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 FAST = {"epochs": 1, "batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.34,
         "augment_copies": 0, "vqa_questions": 2}
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 
 
 def test_bench_cells_tables_failure_and_resume(tmp_path):

@@ -10,7 +10,7 @@ from halo_policy.cli import main
 from halo_policy.data import DatasetStore
 from halo_policy.data.collect import CollectionSpec, collect
 
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_rerun_resumes_only_missing_episodes(dataset, tmp_path):
 def test_other_task_in_directory_is_refused(dataset, capsys):
     out, _ = dataset
     names = sorted(p.name for p in DatasetStore(out).episode_paths())
-    rc = main(["collect", "--task", "HeatStove-v0", "--episodes", "1", "--out", str(out), "--no-progress"])
+    rc = main(["collect", "--task", "HeatStove-v1", "--episodes", "1", "--out", str(out), "--no-progress"])
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "task" in err and TASK in err
@@ -132,16 +132,16 @@ def test_spurious_split_is_measured_and_kept_apart(tmp_path, capsys):
     """HeatStove's cue (the stove goes on after the shortest delay) needs the expert to act: the
     agreement is measured from the stored events. A directory of one split refuses the other."""
     out = tmp_path / "heat"
-    summary = collect(CollectionSpec("HeatStove-v0", "quick", episodes=3, out=out, spurious=1.0), progress=False)
+    summary = collect(CollectionSpec("HeatStove-v1", "quick", episodes=3, out=out, spurious=1.0), progress=False)
     assert summary["spurious_agreement"] == 1.0 and summary["expert_success_rate"] == 1.0
     assert DatasetStore(out).read_manifest()["spurious"] == 1.0
-    clean = collect(CollectionSpec("HeatStove-v0", "quick", episodes=3, out=tmp_path / "clean", seed=40),
+    clean = collect(CollectionSpec("HeatStove-v1", "quick", episodes=3, out=tmp_path / "clean", seed=40),
                     progress=False)
     assert "spurious_agreement" not in clean
     from halo_policy.data.collect import spurious_agreement_rate
 
     assert spurious_agreement_rate(tmp_path / "clean") < 1.0  # delays drawn from the whole range
-    assert main(["collect", "--task", "HeatStove-v0", "--episodes", "3", "--out", str(out)]) == 2
+    assert main(["collect", "--task", "HeatStove-v1", "--episodes", "3", "--out", str(out)]) == 2
     assert "spurious" in capsys.readouterr().err
 
 
@@ -171,9 +171,9 @@ def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
         targets.clear()
         return [o for o in grasp if o > 0.001], [o for o in release if o > 0.001]
 
-    clean = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8)
+    clean = record_expert_episode("ReturnToContainer-v1", 4, frame_every=8)
     clean_grasp, clean_release = misses()
-    corrected = record_expert_episode("ReturnToContainer-v0", 4, frame_every=8, corrections=0.04)
+    corrected = record_expert_episode("ReturnToContainer-v1", 4, frame_every=8, corrections=0.04)
     corrected_grasp, corrected_release = misses()
     assert clean.success and corrected.success
     assert clean_grasp == [] and len(corrected_grasp) == 2 and max(corrected_grasp) <= 0.04
@@ -181,4 +181,4 @@ def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
     assert clean_release == [] and len(corrected_release) == 2 and max(corrected_release) <= 0.04
     assert corrected.meta["corrections"] == 0.04 and "corrections" not in clean.meta
     with pytest.raises(ValueError, match="--corrections must be in"):
-        CollectionSpec("ReturnToContainer-v0", "quick", episodes=1, out="x", corrections=0.5)
+        CollectionSpec("ReturnToContainer-v1", "quick", episodes=1, out="x", corrections=0.5)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -9,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 import halo_policy.envs  # noqa: F401  (registers the tasks)
 from halo_policy.envs import make_env, resolve_config, task_ids
 from halo_policy.envs.rollout import record_expert_episode, run_expert
+from halo_policy.models.policy import PolicyConfig
 
 TASKS = task_ids()
 N_SEEDS = 12  # seeds for success rates: small, deterministic, enough to tell 95% from chance
@@ -17,7 +20,7 @@ SEED0 = 1000  # disjoint from the seeds other tests use
 
 def test_all_five_tasks_registered():
     assert sorted(TASKS) == sorted(
-        ["RetrieveObject-v0", "ReturnToContainer-v0", "StoreNObjects-v0", "HeatStove-v0", "CollabStore-v0"])
+        ["RetrieveObject-v1", "ReturnToContainer-v1", "StoreNObjects-v1", "HeatStove-v1", "CollabStore-v1"])
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +69,9 @@ def test_cue_shown_then_hidden_at_the_decision(task):
         assert ep.meta["decision_cue_visible"] is False, f"seed {seed}: cue visible at the decision step"
         before = ep.frame_steps < ep.decision_step
         assert ep.cue_visible[before].any(), f"seed {seed}: the cue was never shown before the decision"
+        # further back than the local layers' window: only retrieval reaches it
+        gap = _steps_from_last_cue_to_decision(ep)
+        assert gap > WINDOW_STEPS, f"seed {seed}: the cue was last seen {gap} steps before the decision"
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -114,42 +120,76 @@ def test_bad_options_name_the_field(task):
 
 
 def test_unknown_task_lists_known_ones():
-    with pytest.raises(ValueError, match="RetrieveObject-v0"):
+    with pytest.raises(ValueError, match="RetrieveObject-v1"):
         make_env("NoSuchTask-v0")
 
 
+@pytest.mark.parametrize("old", ["RetrieveObject-v0", "CollabStore-v0"])
+def test_removed_v0_ids_name_their_v1_successor(old):
+    new = old.replace("-v0", "-v1")
+    with pytest.raises(ValueError, match=f"{old}.*removed.*{new}"):
+        make_env(old)
+
+
 def test_retrieve_object_k_is_configurable():
-    env = make_env("RetrieveObject-v0", num_slots=3, render_every=10**9)
+    env = make_env("RetrieveObject-v1", num_slots=3, render_every=10**9)
     outcomes = [run_expert(env, s)["success"] for s in range(3)]
     assert sum(outcomes) >= 2
     assert env.task.hidden["num_slots"] == 3
 
 
-def test_return_to_container_fingers_grasp_a_block_2_5cm_off(monkeypatch):
-    """ReturnToContainer widens its fingers: the expert still succeeds with every grasp aimed 2.5 cm
-    off the block, in x (the closing axis) or in y; with the shared fingers the x offset fails."""
-    from halo_policy.envs import scene as sc
-    from halo_policy.envs.experts import ScriptedExpert
-    from halo_policy.envs.tasks import return_to_container as rc
+AIMS = [(0.03, 0.0), (-0.03, 0.0), (0.0, 0.03), (0.0, -0.03), (0.03, 0.03), (-0.03, -0.03), (0.03, -0.03),
+        (-0.03, 0.03)]
 
-    grasp = ScriptedExpert.grasp
-    offset = np.zeros(3)
-    monkeypatch.setattr(ScriptedExpert, "grasp", lambda self, pos, lift_z=0.2: grasp(self, pos + offset, lift_z))
 
-    def outcomes(dx, dy, seeds=(0, 1)):
-        offset[:] = (dx, dy, 0)
-        env = make_env("ReturnToContainer-v0", render_every=10**9)
-        out = [run_expert(env, s)["success"] for s in seeds]
-        env.close()
-        return out
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_with_every_grasp_and_release_aimed_3cm_off(task):
+    """Task suite v1 forgives the errors a policy learned from 64 px frames makes (1 cm is under a
+    pixel in the agent view): every grasp, release and press aimed 3 cm off in x, in y or in both,
+    without correcting, still succeeds."""
+    env = make_env(task, "quick", render_every=10**9)
+    failed = [(aim, seed) for aim in AIMS for seed in (SEED0, SEED0 + 1)
+              if not run_expert(env, seed, aim=aim)["success"]]
+    env.close()
+    assert not failed, f"{task}: the expert failed with these aims and seeds: {failed}"
 
-    assert all(outcomes(0.025, 0) + outcomes(0, 0.025))
-    monkeypatch.setattr(rc, "FINGER_OPEN", sc.FINGER_OPEN)
-    monkeypatch.setattr(rc, "FINGER_HALF_WIDTH", sc.FINGER_HALF_WIDTH)
-    assert not any(outcomes(0.025, 0))
-    other = make_env("StoreNObjects-v0", render_every=10**9)
-    assert other.finger_open == sc.FINGER_OPEN  # the other tasks keep the shared fingers
-    other.close()
+
+_FIELDS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
+WINDOW_STEPS = _FIELDS["window"] // 3 * _FIELDS["stride"]  # 24 entries, 3 per stride (2 cameras, actions): 64 steps
+
+
+def _steps_from_last_cue_to_decision(ep) -> int:
+    before = ep.frame_steps < ep.decision_step
+    return int(ep.decision_step - ep.frame_steps[before][ep.cue_visible[before]].max())
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_cue_lies_further_back_than_the_local_window_on_the_paper_preset(task):
+    """At the decision the last view of the cue lies further back than the local layers' window, so
+    only retrieval can reach it (the quick preset is checked in test_cue_shown_then_hidden_...).
+    Frames every 8 steps: the true last cue frame may be up to 7 steps later than the recorded one."""
+    ep = record_expert_episode(task, SEED0, "paper", frame_every=8)
+    assert ep.decision_step > 0
+    assert _steps_from_last_cue_to_decision(ep) > WINDOW_STEPS + 7
+
+
+@pytest.mark.parametrize("task", ["StoreNObjects-v1", "CollabStore-v1"])
+def test_stored_blocks_are_hidden_from_every_camera(task, episodes):
+    """A block dropped into the chute is out of every camera's view once it has slid under the table
+    (segmentation counts, both cameras), for the rest of the episode: looking cannot replace counting."""
+    ep = episodes[task][0]
+    stored_at = {}  # object index -> first step under the table
+    names = ep.object_names
+    blocks = [i for i, n in enumerate(names) if n.startswith(("cube", "pblock", "rblock")) or n == "green"]
+    assert any(e["name"].endswith("stored_block") for e in ep.events)
+    for i in blocks:
+        under = np.nonzero(ep.object_positions[:, i, 2] < -0.1)[0]
+        if under.size:
+            stored_at[i] = under[0]
+    assert len(stored_at) >= 2, "fewer than two blocks were stored"
+    for i, step in stored_at.items():
+        later = ep.frame_steps > step + 1
+        assert later.any() and ep.object_pixels[later][:, :, i].sum() == 0, f"{names[i]} is seen after it was stored"
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -184,14 +224,14 @@ def test_spurious_split_agrees_in_training_and_not_in_evaluation(task):
 
     seeds = range(2000, 2040)
     spurious = make_env(task, "quick", render_every=10**9, spurious=0.9)
-    trained = agreement(spurious, seeds) if task != "HeatStove-v0" else None
+    trained = agreement(spurious, seeds) if task != "HeatStove-v1" else None
     wins = [run_expert(spurious, s)["success"] for s in range(2000, 2004)]
     spurious.close()
     assert sum(wins) >= 3
     clean = make_env(task, "quick", render_every=10**9)
-    evaluated = agreement(clean, seeds) if task != "HeatStove-v0" else None
+    evaluated = agreement(clean, seeds) if task != "HeatStove-v1" else None
     clean.close()
-    if task == "HeatStove-v0":
+    if task == "HeatStove-v1":
         return  # its cue (when the stove went on) exists only after the expert acted: see test_collect
     assert len(trained) >= 30 and abs(np.mean(trained) - 0.9) < 0.12, np.mean(trained)
     assert np.mean(evaluated) < 0.6, np.mean(evaluated)  # chance (1/K, or 0 for StoreNObjects)
@@ -204,6 +244,6 @@ def test_return_to_container_counts_a_block_carried_low_as_picked(monkeypatch):
     from halo_policy.envs.tasks import return_to_container as rc
 
     monkeypatch.setattr(rc, "CARRY_Z", rc.CARRY_Z - 0.012)
-    env = make_env("ReturnToContainer-v0", render_every=10**9)
+    env = make_env("ReturnToContainer-v1", render_every=10**9)
     assert all(run_expert(env, s)["success"] for s in (1, 2))
     env.close()

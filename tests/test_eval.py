@@ -16,7 +16,7 @@ from halo_policy.models import batch_keys as K
 from halo_policy.models.policy import HaloPolicy, PolicyConfig
 from halo_policy.train.checkpoint import BEST, LAST, write_config, save_weights
 
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 MAX_STEPS = 20  # 3 queries: steps 0, 8, 16
 STRIDE = 8
 
@@ -314,8 +314,8 @@ def test_training_seeds_refused(stand_in_run):
 
 
 def test_other_task_refused(stand_in_run):
-    with pytest.raises(ValueError, match="RetrieveObject-v0.*HeatStove-v0"):
-        evaluate(stand_in_run, task="HeatStove-v0", episodes=1, progress=False)
+    with pytest.raises(ValueError, match="RetrieveObject-v1.*HeatStove-v1"):
+        evaluate(stand_in_run, task="HeatStove-v1", episodes=1, progress=False)
 
 
 def test_bad_arguments_refused(stand_in_run):
@@ -347,7 +347,7 @@ def test_gripper_closes_of_the_expert_and_their_summary(tmp_path):
     from halo_policy.envs.registry import make_env
     from halo_policy.eval.runner import GripperCloses
 
-    env = make_env("ReturnToContainer-v0", "quick", render_every=1000)
+    env = make_env("ReturnToContainer-v1", "quick", render_every=1000)
     try:
         env.reset(seed=3)
         expert = env.task.make_expert(np.random.default_rng([3, 1]))
@@ -367,7 +367,7 @@ def test_gripper_closes_of_the_expert_and_their_summary(tmp_path):
     for c in picks:
         dx, dy, dz = c["offsets"]["block"]
         assert abs(dx) < 0.01 and abs(dy) < 0.01 and 0.04 < -dz < 0.08
-    result = {"task": "ReturnToContainer-v0", "episodes": [{"seed": 3, "success": True, "closes": closes.records}]}
+    result = {"task": "ReturnToContainer-v1", "episodes": [{"seed": 3, "success": True, "closes": closes.records}]}
     summary = grasp_summary(result, "block")
     assert summary["groups"]["picked"]["closes"] == 2 and summary["groups"]["picked"]["centred"] == 1.0
     assert "picked" in format_grasps(summary)

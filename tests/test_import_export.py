@@ -212,7 +212,7 @@ def recorded(tmp_path_factory):
     from halo_policy.vqa import VQASpec, generate_vqa
 
     out = tmp_path_factory.mktemp("recorded")
-    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=2, out=out), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=2, out=out), progress=False)
     generate_vqa(VQASpec(data=out, out=out / "vqa.jsonl.gz", questions_per_episode=40))
     return out
 

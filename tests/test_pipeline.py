@@ -12,24 +12,24 @@ FAST = {"epochs": 1, "batch_size": 2, "queries_per_episode": 4, "warmup_epochs":
 
 
 def test_job_runs_every_stage_and_resumes(tmp_path):
-    spec = JobSpec(out=tmp_path, tasks=["RetrieveObject-v0"], episodes=3, eval_episodes=2, workers=1,
+    spec = JobSpec(out=tmp_path, tasks=["RetrieveObject-v1"], episodes=3, eval_episodes=2, workers=1,
                    progress=False, train_overrides=FAST, policy_overrides=TINY)
     said = []
     report = run_job(spec, say=said.append)
-    task = report["tasks"]["RetrieveObject-v0"]
+    task = report["tasks"]["RetrieveObject-v1"]
     assert task["demonstrations"]["episodes"] == 3 and task["vqa"]["kept"] > 0
     for policy in ("halo", "no_memory"):
         assert 0.0 <= task["policies"][policy]["success_rate"] <= 1.0
-        assert (tmp_path / "runs" / "RetrieveObject-v0" / policy / "eval.json").is_file()
+        assert (tmp_path / "runs" / "RetrieveObject-v1" / policy / "eval.json").is_file()
     assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(report, default=str))
     assert (tmp_path / "report.png").stat().st_size > 1000
-    assert "RetrieveObject-v0" in format_report(report)
+    assert "RetrieveObject-v1" in format_report(report)
     assert any("train halo" in s for s in said)
 
     said.clear()
     again = run_job(spec, say=said.append)  # everything is there: nothing is trained or evaluated again
     assert not any("train" in s or "evaluate" in s for s in said)
-    before = json.loads(json.dumps(report["tasks"], default=str))["RetrieveObject-v0"]
-    after = again["tasks"]["RetrieveObject-v0"]
+    before = json.loads(json.dumps(report["tasks"], default=str))["RetrieveObject-v1"]
+    after = again["tasks"]["RetrieveObject-v1"]
     assert after["policies"] == before["policies"] and after["vqa"] == before["vqa"]
     assert after["demonstrations"]["collected_now"] == 0

@@ -30,28 +30,28 @@ def _episodes(n):
 def results_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("results")
     eps = _episodes(6)
-    write_json(d / "runs" / "halo" / "eval.json", {"task": "RetrieveObject-v0", "policy": "halo", "attention": "topk",
+    write_json(d / "runs" / "halo" / "eval.json", {"task": "RetrieveObject-v1", "policy": "halo", "attention": "topk",
                                                    **summarize(eps), "episodes": eps})
     write_json(d / "runs" / "halo" / "train_summary.json", {"epochs": 3, "steps": 6, "best_val_l1": 0.5,
                                                             "best_epoch": 2, "train_seconds": 4.0, "stop": "epochs"})
-    job = {"preset": "quick", "episodes": 2, "eval_episodes": 6, "tasks": {"RetrieveObject-v0": {
+    job = {"preset": "quick", "episodes": 2, "eval_episodes": 6, "tasks": {"RetrieveObject-v1": {
         "demonstrations": {"expert_success_rate": 1.0}, "vqa": {"kept": 10},
         "policies": {p: {"best_val_l1": 0.4, "train_minutes": 1.0, "success_rate": 0.5, "ci95": [0.2, 0.8],
                          "decision_accuracy": 0.7, "mean_latency_ms": 11.0} for p in ("halo", "no_memory")}}}}
     write_json(d / "report.json", job)
     plot_report(job, d / "report.png")
     write_json(d / "bench" / "results.json", {"records": [
-        {"task": "RetrieveObject-v0", "policy": p, "seed": s, "success_rate": 0.5, "ci95": [0.2, 0.8],
+        {"task": "RetrieveObject-v1", "policy": p, "seed": s, "success_rate": 0.5, "ci95": [0.2, 0.8],
          "memory_failure_rate": 0.2, "manipulation_failure_rate": 0.3} for p in ("halo", "standard_transformer")
-        for s in (0, 1)] + [{"task": "RetrieveObject-v0", "policy": "lstm", "seed": 0, "error": "RuntimeError: boom"}]})
+        for s in (0, 1)] + [{"task": "RetrieveObject-v1", "policy": "lstm", "seed": 0, "error": "RuntimeError: boom"}]})
     (d / "bench" / "results.md").write_text("| task | policy | success |\n|---|---|---|\n| Retrieve | halo | 0.50 |\n")
-    drift = {"kind": "halo.drift", "task": "RetrieveObject-v0", "policy": "halo", "attention": "topk", "k": 8,
+    drift = {"kind": "halo.drift", "task": "RetrieveObject-v1", "policy": "halo", "attention": "topk", "k": 8,
              "num_episodes": 2, "js_divergence": 0.11, "js_per_dim": [0.01, 0.02, 0.03, 0.0], "expert_split_js": 0.04,
              "policy_success_rate": 0.5, "bin_edges": np.linspace(-1, 1, 6).tolist(),
              "policy_histograms": np.ones((4, 5)).tolist(), "expert_histograms": (np.arange(20).reshape(4, 5) + 1).tolist()}
     write_json(d / "drift.json", drift)
     plot_drift(drift, d / "drift.png")
-    probe = {"kind": "halo.probe", "task": "RetrieveObject-v0", "episodes": 50, "folds": 5,
+    probe = {"kind": "halo.probe", "task": "RetrieveObject-v1", "episodes": 50, "folds": 5,
              "backbone": "efficientnet_lite0@block10", "variables": {"target_slot": {
                  "first": {"accuracy": 1.0, "chance": 0.62}, "decision": {"accuracy": 0.48, "chance": 0.62},
                  "curve": {"t": [0.0, 0.5, 1.0], "accuracy": [1.0, 0.48, 1.0], "chance": [0.62] * 3}}}}

@@ -9,7 +9,7 @@ from halo_policy.envs import make_env
 from halo_policy.envs.rollout import run_expert
 from halo_policy.envs.stressors import StressedEnv, Stressors
 
-TASK = "RetrieveObject-v0"
+TASK = "RetrieveObject-v1"
 
 
 def rollout(stress: str, seed: int = 3, steps: int = 60):

@@ -22,7 +22,7 @@ FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_frac
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("train_data")
-    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=4, out=out), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=4, out=out), progress=False)
     return out
 
 
@@ -37,7 +37,7 @@ def test_run_directory_and_loss(data, tmp_path):
         assert (tmp_path / "run" / name).is_file()
     config = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())
     assert config["policy"]["policy"] == "halo" and config["train"]["epochs"] == 3
-    assert config["data"]["task"] == "RetrieveObject-v0" and config["data"]["train_seeds"] == [0, 4]
+    assert config["data"]["task"] == "RetrieveObject-v1" and config["data"]["train_seeds"] == [0, 4]
     assert config["data"]["frame_every"] == 8  # the collector's default, for `halo eval --replan`
     assert set(config["data"]["train_episodes"]).isdisjoint(config["data"]["val_episodes"])
     assert result["steps"] == 3 * 2 and result["best_val_l1"] < 5.0
@@ -127,7 +127,7 @@ def test_dataset_without_cache_gets_one_built_and_stale_cache_is_rebuilt(data, t
     import shutil
 
     shutil.copytree(data, extra)
-    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=5, out=extra), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=extra), progress=False)
     with pytest.raises(CacheError, match="episode_000004"):
         open_cache(extra, backbone.identity(), 64)
 
@@ -254,7 +254,7 @@ def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
 
     other = tmp_path / "other"
     shutil.copytree(data, other)
-    collect(CollectionSpec("RetrieveObject-v0", "quick", episodes=5, out=other), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=other), progress=False)
     with pytest.raises(ValueError, match="another dataset"):
         train(TrainSpec(data=other, out=tmp_path / "run", progress=False, vqa=questions, policy_overrides=TINY,
                         train_overrides=FAST | {"epochs": 1}))

@@ -178,37 +178,37 @@ def test_every_kept_answer_matches_the_raw_annotations(task, datasets, offline_r
 
 
 def test_query_frames_cover_the_whole_episode(datasets, offline_runs):
-    data = load_vqa(offline_runs["StoreNObjects-v0"][0], datasets / "StoreNObjects-v0", kept_only=False)
-    frames = {i: DatasetStore(datasets / "StoreNObjects-v0").open_episode(i).num_frames for i in (0, 1)}
+    data = load_vqa(offline_runs["StoreNObjects-v1"][0], datasets / "StoreNObjects-v1", kept_only=False)
+    frames = {i: DatasetStore(datasets / "StoreNObjects-v1").open_episode(i).num_frames for i in (0, 1)}
     rel = np.array([r.query_frame / (frames[r.episode] - 1) for r in data.records])
     assert 0.4 < rel.mean() < 0.6 and (rel > 0.9).mean() > 0.05  # uniform, not biased to the start
 
 
 def test_summary_file_and_determinism(datasets, offline_runs, tmp_path):
-    path, summary = offline_runs["RetrieveObject-v0"]
-    written = json.loads(path.with_name("RetrieveObject-v0.summary.json").read_text())
+    path, summary = offline_runs["RetrieveObject-v1"]
+    written = json.loads(path.with_name("RetrieveObject-v1.summary.json").read_text())
     assert written["kept"] == summary["kept"] and written["per_family"] == summary["per_family"]
     again = tmp_path / "again.jsonl.gz"
-    generate_vqa(VQASpec(data=datasets / "RetrieveObject-v0", out=again, questions_per_episode=QUESTIONS))
+    generate_vqa(VQASpec(data=datasets / "RetrieveObject-v1", out=again, questions_per_episode=QUESTIONS))
     assert again.read_bytes() == path.read_bytes()
     other = tmp_path / "other.jsonl.gz"
-    generate_vqa(VQASpec(data=datasets / "RetrieveObject-v0", out=other, questions_per_episode=QUESTIONS, seed=1))
+    generate_vqa(VQASpec(data=datasets / "RetrieveObject-v1", out=other, questions_per_episode=QUESTIONS, seed=1))
     assert other.read_bytes() != path.read_bytes()
 
 
 def test_question_file_from_another_dataset_is_refused(datasets, offline_runs, capsys):
-    path, _ = offline_runs["HeatStove-v0"]
-    with pytest.raises(VQAError, match="another dataset.*task is 'HeatStove-v0'"):
-        load_vqa(path, datasets / "RetrieveObject-v0")
+    path, _ = offline_runs["HeatStove-v1"]
+    with pytest.raises(VQAError, match="another dataset.*task is 'HeatStove-v1'"):
+        load_vqa(path, datasets / "RetrieveObject-v1")
     before = path.read_bytes()
-    rc = main(["vqa", "--data", str(datasets / "RetrieveObject-v0"), "--out", str(path)])
+    rc = main(["vqa", "--data", str(datasets / "RetrieveObject-v1"), "--out", str(path)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "refusing to overwrite" in err
     assert path.read_bytes() == before
 
 
 def test_dataset_without_annotations_is_refused_and_nothing_written(datasets, tmp_path, capsys):
-    src = DatasetStore(datasets / "HeatStove-v0")
+    src = DatasetStore(datasets / "HeatStove-v1")
     ep = src.read_episode(0)
     F, C, T = ep.num_frames, len(ep.cameras), ep.num_steps
     bare = dataclasses.replace(ep, object_names=[], object_boxes=np.zeros((F, C, 0, 4), np.int16),
@@ -238,7 +238,7 @@ def test_a_failing_write_leaves_nothing_behind(datasets, tmp_path, monkeypatch):
     monkeypatch.setattr(VQARecord, "to_json", flaky)
     out = tmp_path / "q.jsonl.gz"
     with pytest.raises(OSError, match="disk full"):
-        generate_vqa(VQASpec(data=datasets / "RetrieveObject-v0", out=out, questions_per_episode=QUESTIONS))
+        generate_vqa(VQASpec(data=datasets / "RetrieveObject-v1", out=out, questions_per_episode=QUESTIONS))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -249,12 +249,12 @@ def test_unreachable_server_and_missing_key_are_clear(datasets, tmp_path, monkey
     out = tmp_path / "q.jsonl"
     llm = LLMConfig(base_url=f"http://127.0.0.1:{port}/v1", timeout_s=5, client_retries=0)
     with pytest.raises(VQAError, match="cannot reach the LLM server"):
-        generate_vqa(VQASpec(data=datasets / "HeatStove-v0", out=out, backend="openai", questions_per_episode=2,
+        generate_vqa(VQASpec(data=datasets / "HeatStove-v1", out=out, backend="openai", questions_per_episode=2,
                              episodes=1, llm=llm))
     assert not out.exists()
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     with pytest.raises(VQAError, match="no API key"):
-        generate_vqa(VQASpec(data=datasets / "HeatStove-v0", out=out, backend="openai", llm=LLMConfig()))
+        generate_vqa(VQASpec(data=datasets / "HeatStove-v1", out=out, backend="openai", llm=LLMConfig()))
 
 
 # ----------------------------------------------------------------------------- a real LLM on loopback
@@ -262,7 +262,7 @@ def test_unreachable_server_and_missing_key_are_clear(datasets, tmp_path, monkey
 def _llm_spec(datasets, out, url, **llm):
     cfg = LLMConfig(model="smollm2", base_url=url, api_key_env="HALO_TEST_LLM_KEY", frames_per_request=2,
                     context_frames=3, concurrency=1, response_format="json_schema", timeout_s=120, **llm)
-    return VQASpec(data=datasets / "RetrieveObject-v0", out=out, backend="openai", questions_per_episode=2,
+    return VQASpec(data=datasets / "RetrieveObject-v1", out=out, backend="openai", questions_per_episode=2,
                    episodes=1, llm=cfg)
 
 
@@ -274,7 +274,7 @@ def test_openai_backend_against_a_real_server(llm_server, llm_api_key, datasets,
     assert "vqa requests" in capsys.readouterr().err  # the progress bar over the requests
     header = read_header(out)
     assert header["backend"] == "openai" and header["llm"]["model"] == "smollm2"
-    data = load_vqa(out, datasets / "RetrieveObject-v0", kept_only=False)
+    data = load_vqa(out, datasets / "RetrieveObject-v1", kept_only=False)
     assert first["generated"] == len(data.records) and first["malformed_replies"] == len(first["malformed"])
     for r in data.records:  # judged, or skipped with the reason recorded
         assert r.question and r.answer and r.query_frame in range(20) and (r.score is not None or r.reason)
@@ -344,7 +344,7 @@ def test_look_alike_objects_are_numbered_left_to_right():
         visible[1, 0, o] = True
     boxes[0, 1, 4], visible[0, 1, 4] = (0, 0, 5, 5), True  # plate3: only the wrist camera sees it
     events = [EventMark("picked_from_plate", 3), EventMark("placed_on_plate0", 9), EventMark("placed_on_plate1", 12)]
-    desc = EpisodeDescription(0, "ReturnToContainer-v0", "put it back", ["agentview", "wrist"], names,
+    desc = EpisodeDescription(0, "ReturnToContainer-v1", "put it back", ["agentview", "wrist"], names,
                               np.array([0, 8]), boxes, visible, events)
     out = number_by_place(desc, ("plate",))
     assert out.object_names == names

@@ -28,7 +28,7 @@ def data(tmp_path_factory):
     for task in task_ids():
         collect(CollectionSpec(task, "quick", episodes=1, out=root / task, seed=3), progress=False)
     # a short-framed HeatStove dataset keeps the single prompt (the whole trajectory) small for SmolLM2
-    collect(CollectionSpec("HeatStove-v0", "quick", episodes=1, out=root / "heat_sparse", seed=3, frame_every=48),
+    collect(CollectionSpec("HeatStove-v1", "quick", episodes=1, out=root / "heat_sparse", seed=3, frame_every=48),
             progress=False)
     return root
 
@@ -72,7 +72,7 @@ def _with(rec: VQARecord, **changes) -> VQARecord:
 
 
 def test_corrupted_answers_are_caught(data, offline):
-    task = "RetrieveObject-v0"
+    task = "RetrieveObject-v1"
     auditor = _auditor(data, task)
 
     count = _kept(data, offline, task, "visible_count")
@@ -124,7 +124,7 @@ def test_corrupted_answers_are_caught(data, offline):
 
 
 def test_event_count_corruption(data, offline):
-    task = "StoreNObjects-v0"
+    task = "StoreNObjects-v1"
     auditor = _auditor(data, task)
     rec = _kept(data, offline, task, "event_count")
     assert auditor.audit(_with(rec)).verdict == "correct"
@@ -133,7 +133,7 @@ def test_event_count_corruption(data, offline):
 
 
 def test_elapsed_time_corruption(data, offline):
-    task = "HeatStove-v0"
+    task = "HeatStove-v1"
     auditor = _auditor(data, task)
     rec = _kept(data, offline, task, "elapsed")
     assert "since the stove was turned on" in rec.question and auditor.audit(_with(rec)).verdict == "correct"
@@ -145,7 +145,7 @@ def test_elapsed_time_corruption(data, offline):
 
 
 def test_audit_cli_writes_json_and_png(data, offline, capsys):
-    task = "HeatStove-v0"
+    task = "HeatStove-v1"
     assert main(["vqa", "--data", str(data / task), "--audit-only", str(offline[task])]) == 0
     out = capsys.readouterr().out
     assert "hallucinated" in out and "audit written to" in out
@@ -164,10 +164,10 @@ def test_single_prompt_message_with_images():
 
     from halo_policy.vqa.describe import EpisodeDescription
 
-    desc = EpisodeDescription(0, "HeatStove-v0", "turn it on", ["agentview"], ["button"], np.array([0, 8]),
+    desc = EpisodeDescription(0, "HeatStove-v1", "turn it on", ["agentview"], ["button"], np.array([0, 8]),
                               np.zeros((2, 1, 1, 4), int), np.zeros((2, 1, 1), bool), [])
     url = _png_url(np.zeros((4, 4, 3), np.uint8))
-    msgs = single_prompt_messages(desc, profile_for("HeatStove-v0"), "frame 0 ...", [1], [(0, "agentview", url)])
+    msgs = single_prompt_messages(desc, profile_for("HeatStove-v1"), "frame 0 ...", [1], [(0, "agentview", url)])
     parts = msgs[1]["content"]
     assert url.startswith("data:image/png;base64,") and parts[-1] == {"type": "image_url", "image_url": {"url": url}}
     assert "camera images" in msgs[0]["content"]
@@ -204,7 +204,7 @@ def test_single_prompt_against_a_real_server(llm_server, llm_api_key, data, tmp_
 
 
 def test_free_text_answers_in_the_papers_formats(data, offline):
-    task = "RetrieveObject-v0"
+    task = "RetrieveObject-v1"
     auditor = _auditor(data, task)
     box = _kept(data, offline, task, "box")
     x0, y0, x1, y1 = (int(v) for v in re.findall(r"\d+", box.answer))

@@ -57,6 +57,7 @@ import h5py
 import numpy as np
 
 from halo_policy.data.episode import Episode
+from halo_policy.envs.registry import removed_task_error
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "dataset.json"
@@ -300,6 +301,9 @@ class EpisodeReader:
                 raise DatasetError(
                     f"{self.path}: format_version {version} is newer than this library supports ({FORMAT_VERSION})"
                 )
+            removed = removed_task_error(str(f.attrs["task"]), f"{self.path}")
+            if removed:
+                raise DatasetError(removed)
             self.cameras: list[str] = [str(c) for c in f.attrs["cameras"]]
             self.object_names: list[str] = [str(n) for n in f.attrs["object_names"]]
             required = list(ARRAY_DTYPES) + [f"frames/{cam}" for cam in self.cameras]
@@ -552,6 +556,9 @@ class DatasetStore:
             raise DatasetError(f"{self.manifest_path}: unreadable manifest: {exc}") from exc
         if not isinstance(data, dict):
             raise DatasetError(f"{self.manifest_path}: manifest must be a JSON object, got {type(data).__name__}")
+        removed = removed_task_error(str(data.get("task")), f"dataset {self.directory}")
+        if removed:  # its episodes, and the feature caches built from them, are v0's
+            raise DatasetError(removed)
         return data
 
     def write_manifest(self, manifest: dict[str, Any]) -> Path:

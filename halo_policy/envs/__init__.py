@@ -1,6 +1,6 @@
 """MuJoCo memory tasks, their scripted experts and privileged annotations.
 
-Importing this package registers every task with Gymnasium (`gym.make("RetrieveObject-v0")`).
+Importing this package registers every task with Gymnasium (`gym.make("RetrieveObject-v1")`).
 """
 
 from halo_policy.envs import tasks  # noqa: F401  (registers the tasks)

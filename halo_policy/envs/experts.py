@@ -159,8 +159,9 @@ class ScriptedExpert:
         yield from self.move_to((x, y, z + 0.092), tol=0.004, jitter=False, speed=0.4, max_steps=25)
         yield from self.move_to((x, y, lift_z), tol=0.015, jitter=False)
 
-    def wander(self, steps: int, low=(-0.2, -0.15, 0.18), high=(0.2, 0.05, 0.28)) -> Skill:
-        """Move between random waypoints for `steps` steps: time passes, nothing is revealed."""
+    def wander(self, steps: int, low=(-0.2, -0.15, 0.21), high=(0.2, 0.05, 0.28)) -> Skill:
+        """Move between random waypoints for `steps` steps: time passes, nothing is revealed. The lowest
+        palm height keeps the open fingers (8 cm long) over the covers' knobs (10 cm)."""
         end = self.env.step_count + int(steps)
         while self.env.step_count < end:
             target = self.rng.uniform(low, high)

@@ -1,6 +1,6 @@
 """Task registry: `@register_task` records a Task class with its presets; `make_env` builds the env.
 
-Every task is also registered with Gymnasium as `<Name>-v0`, e.g. `gym.make("RetrieveObject-v0",
+Every task is also registered with Gymnasium as `<Name>-v1`, e.g. `gym.make("RetrieveObject-v1",
 preset="paper")`.
 """
 
@@ -13,6 +13,21 @@ from typing import Any
 import gymnasium as gym
 
 PRESETS = ("quick", "paper")
+# task suite v0's ids, removed with v1 (docs/tasks.md, "Task suite v1"): v1 asks the same memory
+# questions with tolerant manipulation, so v0 data, caches and runs are not comparable and are refused
+REMOVED_TASKS = {f"{name}-v0": f"{name}-v1" for name in
+                 ("RetrieveObject", "ReturnToContainer", "StoreNObjects", "HeatStove", "CollabStore")}
+
+
+def removed_task_error(env_id: str, what: str = "task") -> str | None:
+    """The message for a removed v0 task id (`what` made with it: a dataset, a run), else None."""
+    if env_id not in REMOVED_TASKS:
+        return None
+    new = REMOVED_TASKS[env_id]
+    if what == "task":
+        return f"task {env_id!r} was removed with task suite v0; use {new!r} (docs/tasks.md says what changed)"
+    return (f"{what} was made with {env_id}, a task of the removed suite v0; v1 commands refuse v0 "
+            f"datasets, caches and runs: collect and train again with {new} (docs/tasks.md says what changed)")
 
 
 @dataclass(frozen=True)
@@ -54,6 +69,9 @@ def task_ids() -> list[str]:
 
 
 def get_spec(env_id: str) -> TaskSpec:
+    removed = removed_task_error(env_id)
+    if removed:
+        raise ValueError(removed)
     if env_id not in _TASKS:
         raise ValueError(f"unknown task id {env_id!r}; known tasks: {', '.join(_TASKS)}")
     return _TASKS[env_id]

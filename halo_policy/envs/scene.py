@@ -19,7 +19,7 @@ WORKSPACE_HIGH = np.array([0.36, 0.30, 0.40])
 # task suite v1: wide fingers that open far, so that a grasp aimed 3 cm off in x (the closing axis)
 # or in y still closes on a 4 cm object (v0's 4.5 cm travel and 2.4 cm width failed beyond ~2 cm)
 FINGER_OPEN = 0.065  # each finger's travel from the centre when fully open (gap 13 cm)
-FINGER_HALF_WIDTH = 0.03  # each finger's half extent in y, across the closing axis
+FINGER_HALF_WIDTH = 0.035  # each finger's half extent in y, across the closing axis (7 cm wide)
 # objects a grasp may touch stand this far apart (centres, along x): an open finger 3 cm off
 # (6.5 cm travel, 6 mm thick) stays clear of a neighbouring 4 cm object
 GRASP_CLEARANCE = 0.13

@@ -17,6 +17,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from halo_policy.envs.registry import removed_task_error
+
 FORMAT_VERSION = 1
 CONFIG, BEST, LAST, STATE = "config.json", "model.safetensors", "last.safetensors", "trainer_state.pt"
 
@@ -44,9 +46,14 @@ def read_config(run: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{run} is not a training run: {path} is missing")
     try:
-        return json.loads(path.read_text())
+        config = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path} is not valid JSON: {e}") from None
+    task = config.get("data", {}).get("task") if isinstance(config, dict) else None
+    removed = removed_task_error(str(task), f"run {run}")
+    if removed:
+        raise CheckpointError(removed)
+    return config
 
 
 def save_weights(path: Path, model: torch.nn.Module) -> None:

@@ -93,7 +93,7 @@ GENERIC = TaskProfile(description="A robot manipulates objects on a table in fro
                                   "a second camera sits on its wrist.")
 
 PROFILES: dict[str, TaskProfile] = {
-    "RetrieveObject-v0": TaskProfile(
+    "RetrieveObject-v1": TaskProfile(
         offline_draws=3000,  # its time frames and most cover boxes are the same in every episode
         description=("A red block is shown on the table while covers hover above the possible places; the "
                      "covers then come down and hide it. After a delay the robot must lift the cover that "
@@ -106,7 +106,7 @@ PROFILES: dict[str, TaskProfile] = {
                 "lifted_cover{i}": "the robot lift cover {i}"},
         phases=(Phase("covers_lowered", None, "was the red block hidden under a cover"),),
     ),
-    "ReturnToContainer-v0": TaskProfile(
+    "ReturnToContainer-v1": TaskProfile(
         offline_draws=1500,
         description=("A block rests on one of three coloured plates. The robot picks it up, puts it in the "
                      "sink, waits, then must put it back on the plate it came from. Once the block has "
@@ -120,7 +120,7 @@ PROFILES: dict[str, TaskProfile] = {
         phases=(Phase("picked_from_plate", "placed_in_sink", "was the robot carrying the block to the sink"),
                 Phase("placed_in_sink", "picked_from_sink", "was the block in the sink")),
     ),
-    "StoreNObjects-v0": TaskProfile(
+    "StoreNObjects-v1": TaskProfile(
         offline_draws=900,
         description=("Blocks stand on the table beside a tall-walled bin that hides its contents. The robot "
                      "must put exactly N blocks (N is in the instruction) into the bin, then press the "
@@ -132,7 +132,7 @@ PROFILES: dict[str, TaskProfile] = {
                 "button_pressed": "the robot press the button"},
         counted={"blocks had been put in the bin": ("stored_block",)},
     ),
-    "HeatStove-v0": TaskProfile(
+    "HeatStove-v1": TaskProfile(
         offline_draws=2200,  # short episodes: most draws repeat a question, more are needed for 20k
         description=("The robot presses the button to turn the stove on, lets it heat for T minutes (T is in "
                      "the instruction) and presses the button again to turn it off. The burner does not "
@@ -142,7 +142,7 @@ PROFILES: dict[str, TaskProfile] = {
         phases=(Phase("stove_on", "stove_off", "was the stove on"),),
         elapsed={"stove_on": "the stove was turned on"},  # the timer the task is about
     ),
-    "CollabStore-v0": TaskProfile(
+    "CollabStore-v1": TaskProfile(
         offline_draws=1100,
         description=("A partner gripper puts one to three purple blocks into an opaque bin and leaves. The "
                      "robot must add purple blocks from its own pile until the bin holds the total in the "

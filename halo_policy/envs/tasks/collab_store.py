@@ -59,11 +59,11 @@ PAPER = CollabStoreConfig(partner_delay=(100, 300), partner_pause=(60, 200), rob
                           max_steps=3000)
 
 
-@register_task("CollabStore-v0", CollabStoreConfig, {"quick": QUICK, "paper": PAPER})
+@register_task("CollabStore-v1", CollabStoreConfig, {"quick": QUICK, "paper": PAPER})
 class CollabStore(Task):
     """Counting memory: the partner stores P purple blocks; add total - P, then the green block."""
 
-    name = "CollabStore-v0"
+    name = "CollabStore-v1"
     memory_type = "counting"
 
     def build(self, scene: sc.Scene) -> None:

@@ -55,11 +55,11 @@ QUICK = HeatStoveConfig()
 PAPER = HeatStoveConfig(minute_steps=600, start_delay=(100, 1300), tolerance=100, max_steps=7000)
 
 
-@register_task("HeatStove-v0", HeatStoveConfig, {"quick": QUICK, "paper": PAPER})
+@register_task("HeatStove-v1", HeatStoveConfig, {"quick": QUICK, "paper": PAPER})
 class HeatStove(Task):
     """Event-time memory: turn the stove on, heat for T minutes, then turn it off on time."""
 
-    name = "HeatStove-v0"
+    name = "HeatStove-v1"
     memory_type = "event-time"
 
     def build(self, scene: sc.Scene) -> None:

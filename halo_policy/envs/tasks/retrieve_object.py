@@ -50,11 +50,11 @@ QUICK = RetrieveObjectConfig()
 PAPER = RetrieveObjectConfig(show_steps=30, lower_steps=15, delay_steps=(330, 390), max_steps=800)
 
 
-@register_task("RetrieveObject-v0", RetrieveObjectConfig, {"quick": QUICK, "paper": PAPER})
+@register_task("RetrieveObject-v1", RetrieveObjectConfig, {"quick": QUICK, "paper": PAPER})
 class RetrieveObject(Task):
     """Spatial memory: the red block is hidden under one of K covers; lift that one and fetch it."""
 
-    name = "RetrieveObject-v0"
+    name = "RetrieveObject-v1"
     memory_type = "spatial"
 
     @property

@@ -53,11 +53,11 @@ QUICK = ReturnToContainerConfig()
 PAPER = ReturnToContainerConfig(hold_steps=(8, 16), delay_steps=(355, 415), max_steps=740)
 
 
-@register_task("ReturnToContainer-v0", ReturnToContainerConfig, {"quick": QUICK, "paper": PAPER})
+@register_task("ReturnToContainer-v1", ReturnToContainerConfig, {"quick": QUICK, "paper": PAPER})
 class ReturnToContainer(Task):
     """Relational memory: the block visits the sink and must go back to the plate it came from."""
 
-    name = "ReturnToContainer-v0"
+    name = "ReturnToContainer-v1"
     memory_type = "relational"
 
     def build(self, scene: sc.Scene) -> None:

@@ -18,7 +18,7 @@ BIN_XY = (0.19, 0.2)
 BUTTON_XY, BUTTON_RGBA = (-0.22, -0.1), (0.85, 0.15, 0.15, 1)
 # the blocks start on grid cells sc.GRASP_CLEARANCE apart (no jitter, no yaw): an open finger 3 cm off
 # never touches a neighbour, and the hole and the button stay clear too
-CELLS = [(x, y) for y in (-0.21, -0.08, 0.05) for x in (-0.06, 0.07, 0.2, 0.33)]
+CELLS = [(x, y) for y in (-0.22, -0.09, 0.04) for x in (-0.07, 0.06, 0.19)]
 CARRY_Z = 0.16  # palm height with a block
 DROP_PALM_Z = 0.13  # let go here: the block's bottom ~6 cm over the hole
 # after storing, the hand waits over the front of the table
@@ -67,11 +67,11 @@ PAPER = StoreNObjectsConfig(num_to_store=(2, 3, 4), extra_objects=(1, 2, 3), hol
                             gap_steps=(68, 90), target_steps=2048, max_steps=2900)
 
 
-@register_task("StoreNObjects-v0", StoreNObjectsConfig, {"quick": QUICK, "paper": PAPER})
+@register_task("StoreNObjects-v1", StoreNObjectsConfig, {"quick": QUICK, "paper": PAPER})
 class StoreNObjects(Task):
     """Counting memory: drop N of M identical blocks into a chute that hides them, then press the button."""
 
-    name = "StoreNObjects-v0"
+    name = "StoreNObjects-v1"
     memory_type = "counting"
 
     def build(self, scene: sc.Scene) -> None:
