@@ -157,7 +157,7 @@ class Scene:
         y_mid, z_mid = y + half - length / 2, -0.06 - drop / 2
         w = 0.005
         geoms = [
-            f'<geom name="{name}_ramp" type="box" pos="{_v((x, y_mid, z_mid))}" euler="{-angle:.5f} 0 0" '
+            f'<geom name="{name}_ramp" type="box" pos="{_v((x, y_mid, z_mid))}" euler="{angle:.5f} 0 0" '
             f'size="{half} {length / 2 / np.cos(angle):.5f} {w}" rgba="{_v(rgba)}" friction="0.05 0.01 0.001" '
             f'priority="1"/>',
         ]

@@ -18,7 +18,7 @@ PURPLE, GREEN = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1)
 BIN_XY = (0.14, 0.08)
 RELEASE_Z, CARRY_Z = 0.08, 0.16  # block centre when let go over the hole; palm height when carrying
 PARTNER_LIFT_Z, PICK_Z = 0.24, 0.14  # the partner's carrying height; the robot's over its own pile
-MAX_PILE = 5
+MAX_PILE = 4  # with the green block, five of the six cells: the spurious split keeps one free for it
 # the robot's pile: grid cells sc.GRASP_CLEARANCE apart, no jitter, one block (or the green one) each
 PILE_CELLS = [(x, y) for x in (-0.32, -0.19) for y in (-0.22, -0.09, 0.04)]
 PARTNER_HOME = np.array([0.40, 0.20, 0.30])  # its mount; it reaches x 0.0 .. 0.8
@@ -31,7 +31,7 @@ LEFT_LOW, LEFT_HIGH = (-0.28, -0.2, 0.2), (-0.1, -0.04, 0.28)
 @dataclass(frozen=True)
 class CollabStoreConfig:
     total: int = 3  # purple blocks wanted in the bin; the partner stores 1..total of them
-    pile_size: tuple[int, int] = (3, 5)  # the robot's purple blocks, drawn per episode
+    pile_size: tuple[int, int] = (2, 4)  # the robot's purple blocks, drawn per episode
     partner_delay: tuple[int, int] = (0, 5)  # steps before the partner starts
     partner_pause: tuple[int, int] = (0, 4)  # steps the partner rests after each block
     # steps the robot idles after the partner has gone: the partner's last block went in further back
