@@ -62,7 +62,7 @@ class BenchSpec:
 
     def __post_init__(self):
         from halo_policy.envs import get_spec, task_ids
-        from halo_policy.envs.registry import REMOVED_TASKS
+        from halo_policy.suite import REMOVED_TASKS
         from halo_policy.models.registry import policy_names
         from halo_policy.stages import fill_from_preset, parse_policy
 

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from halo_policy import recipe
+
 PRESETS = ("quick", "paper")
 
 
@@ -368,11 +370,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--spurious", type=float, nargs="?", const=0.9, default=0.0, metavar="P",
                    help="training split with a spurious cue agreeing with the hidden variable with probability "
                         "P (0.9 when given alone; docs/conditions.md)")
-    c.add_argument("--frame-every", type=int, default=8,
-                   help="keep frames every N steps (8, the memory stride; 1 also trains queries between strides)")
-    c.add_argument("--corrections", type=float, default=0.0, metavar="METRES",
+    c.add_argument("--frame-every", type=int, default=recipe.FRAME_EVERY,
+                   help="keep frames every N steps (default 1, the recipe: it also trains queries between "
+                        "strides; 8, the memory stride, records 8x less)")
+    c.add_argument("--corrections", type=float, default=recipe.CORRECTIONS, metavar="METRES",
                    help="every grasp and release first heads for a point up to this far off its target, "
-                        "then corrects (0: none)")
+                        "then corrects (default 0.04, the recipe; 0: none)")
     c.add_argument("--video", action="store_true", help="also write an MP4 of both cameras per episode")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(fn=_cmd_collect)
@@ -480,8 +483,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="blend the overlapping action chunks, weight exp(-DECAY * age in queries)")
     ev.add_argument("--replan", type=int, default=None, metavar="STEPS",
                     help="query the policy every STEPS control steps, a divisor of the memory stride "
-                         "(default: the stride, 8); the memory still takes an entry every stride. "
-                         "For policies trained on every-step frames (halo collect --frame-every 1)")
+                         "(default: 4, the recipe, for runs trained on frames every 1, 2 or 4 steps; else "
+                         "the stride, 8); the memory still takes an entry every stride")
     ev.add_argument("--stress", default="", metavar="NAME=VALUE,...",
                     help="drift stressors: action_noise, push_prob, push_speed, obs_noise, lighting "
                          "(docs/conditions.md), e.g. action_noise=0.1,push_prob=0.01")

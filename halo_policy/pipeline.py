@@ -64,7 +64,7 @@ def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
 def run_job(spec: JobSpec, say=print) -> dict[str, Any]:
     """Run (or resume) the whole job; writes OUT/report.json and OUT/report.png, returns the report."""
     from halo_policy.envs import get_spec, task_ids
-    from halo_policy.envs.registry import REMOVED_TASKS
+    from halo_policy.suite import REMOVED_TASKS
     from halo_policy.data.store import write_json
 
     tasks = spec.tasks or task_ids()

@@ -348,3 +348,15 @@ def test_corrupted_chunk_found_by_deep_check(tmp_path: Path) -> None:
     assert [p.path for p in deep] == [path] and "frames/agentview" in deep[0].issue
     with open_episode(path) as reader, pytest.raises(DatasetError, match="frames/agentview"):
         reader.load()
+
+
+def test_datasets_made_with_a_removed_v0_task_are_refused_naming_the_v1_id(tmp_path: Path) -> None:
+    path = write_episode(tmp_path / "ep", 0, make_episode(task="StoreNObjects-v0"))
+    with pytest.raises(DatasetError, match=r"StoreNObjects-v0.*suite v0.*StoreNObjects-v1") as e:
+        open_episode(path)
+    assert str(path) in str(e.value)
+    store = DatasetStore(tmp_path / "manifest")
+    store.write_manifest({"task": "HeatStove-v0", "preset": "quick"})
+    with pytest.raises(DatasetError, match=r"HeatStove-v0.*HeatStove-v1"):
+        store.read_manifest()
+    assert path.is_file() and store.manifest_path.is_file()  # refused, not removed

@@ -332,3 +332,9 @@ def test_pixel_keypoints_train_and_run_in_closed_loop(data, tmp_path):
     assert plain[K.PIXELS].shape[2:] == (2, 16, 16, 3) and plain[K.QUERY_PIXELS].dtype == torch.uint8
     shaken = make_batch(eps[:2], np.random.default_rng(0), 8, 8, 4, augment=True)
     assert not torch.equal(plain[K.PIXELS], shaken[K.PIXELS])  # a brightness and contrast per episode
+
+
+def test_a_run_trained_on_a_removed_v0_task_is_refused_naming_the_v1_id(tmp_path):
+    (tmp_path / ckpt.CONFIG).write_text(json.dumps({"data": {"task": "RetrieveObject-v0"}, "policy": {}}))
+    with pytest.raises(ckpt.CheckpointError, match=r"RetrieveObject-v0.*RetrieveObject-v1"):
+        ckpt.read_config(tmp_path)

@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from halo_policy import recipe
 from halo_policy.data.store import DatasetError, DatasetStore, episode_filename
 from halo_policy.data.video import write_episode_video
 from halo_policy.workers import process_pool
 
-FRAME_EVERY = 8  # frames kept at the memory stride: the policy renders and encodes that often
 
 
 @dataclass(frozen=True)
@@ -34,9 +34,10 @@ class CollectionSpec:
     workers: int = 1
     video: bool = False
     image_size: int = 64
-    frame_every: int = FRAME_EVERY
+    frame_every: int = recipe.FRAME_EVERY
     spurious: float = 0.0  # > 0: the training split with a spurious cue (docs/conditions.md)
-    corrections: float = 0.0  # > 0: every grasp and release first heads up to this many metres off, then corrects (experts.py)
+    # > 0: every grasp and release first heads up to this many metres off, then corrects (experts.py)
+    corrections: float = recipe.CORRECTIONS
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config

@@ -57,7 +57,7 @@ import h5py
 import numpy as np
 
 from halo_policy.data.episode import Episode
-from halo_policy.envs.registry import removed_task_error
+from halo_policy.suite import removed_task_error
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "dataset.json"

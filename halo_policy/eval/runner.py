@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from halo_policy import recipe
 from halo_policy.envs.base import CAMERAS
 from halo_policy.eval.metrics import summarize
 from halo_policy.models import batch_keys as K
@@ -495,6 +496,8 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
                              f"[{lo}, {hi}); choose a seed >= {hi} or one with seed + episodes <= {lo}")
     name, backbone_weights = _backbone_fields(data)
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
+    if replan is None:  # the recipe's, where the training frames cover its offsets
+        replan = recipe.default_replan(stride, data.get("frame_every"))
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
                     backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
                     video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble,

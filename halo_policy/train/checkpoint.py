@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from halo_policy.envs.registry import removed_task_error
+from halo_policy.suite import removed_task_error
 
 FORMAT_VERSION = 1
 CONFIG, BEST, LAST, STATE = "config.json", "model.safetensors", "last.safetensors", "trainer_state.pt"
