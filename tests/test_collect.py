@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from halo_policy import recipe
 from halo_policy.cli import main
 from halo_policy.data import DatasetStore
 from halo_policy.data.collect import CollectionSpec, collect
@@ -98,7 +99,7 @@ def test_video_plays_in_real_time(tmp_path):
     collect(CollectionSpec(TASK, "quick", episodes=1, out=tmp_path, video=True), progress=False)
     video = tmp_path / "videos" / "episode_000000.mp4"
     reader = imageio.get_reader(video)
-    assert reader.get_meta_data()["fps"] == pytest.approx(10 / 8, rel=0.05)
+    assert reader.get_meta_data()["fps"] == pytest.approx(10 / recipe.FRAME_EVERY, rel=0.05)  # the recipe's frames
     with DatasetStore(tmp_path).open_episode(0) as ep:
         assert reader.count_frames() == ep.num_frames
 

@@ -122,9 +122,10 @@ PROFILES: dict[str, TaskProfile] = {
     ),
     "StoreNObjects-v1": TaskProfile(
         offline_draws=900,
-        description=("Blocks stand on the table beside a tall-walled bin that hides its contents. The robot "
-                     "must put exactly N blocks (N is in the instruction) into the bin, then press the "
-                     "button. It cannot see how many are already inside, so it must count them. The blocks are "
+        description=("Blocks stand on the table beside a bin: a hole in the table over a chute that slides "
+                     "what is dropped in under the table, out of sight. The robot must put exactly N blocks "
+                     "(N is in the instruction) into the bin, then press the button. It cannot see how many "
+                     "are already inside, so it must count them. The blocks are "
                      "numbered from left to right as the agent-view camera first sees them."),
         stems={"cube": "block"},
         numbered_by_place=("cube",),
@@ -144,7 +145,8 @@ PROFILES: dict[str, TaskProfile] = {
     ),
     "CollabStore-v1": TaskProfile(
         offline_draws=1100,
-        description=("A partner gripper puts one to three purple blocks into an opaque bin and leaves. The "
+        description=("A partner gripper drops one to three purple blocks into a bin that hides them (a hole "
+                     "in the table over a chute) and leaves. The "
                      "robot must add purple blocks from its own pile until the bin holds the total in the "
                      "instruction, then add the green block. It must remember how many the partner stored. Blocks of one kind are "
                      "numbered from left to right as the agent-view camera first sees them."),
