@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
+from halo_policy import recipe
 from halo_policy.data.collect import CollectionSpec, collect
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.loop import TRAIN_PRESETS, TrainConfig, TrainSpec, train
@@ -38,7 +39,7 @@ def test_run_directory_and_loss(data, tmp_path):
     config = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())
     assert config["policy"]["policy"] == "halo" and config["train"]["epochs"] == 3
     assert config["data"]["task"] == "RetrieveObject-v1" and config["data"]["train_seeds"] == [0, 4]
-    assert config["data"]["frame_every"] == 8  # the collector's default, for `halo eval --replan`
+    assert config["data"]["frame_every"] == recipe.FRAME_EVERY  # the collector's default, for `halo eval --replan`
     assert set(config["data"]["train_episodes"]).isdisjoint(config["data"]["val_episodes"])
     assert result["steps"] == 3 * 2 and result["best_val_l1"] < 5.0
     assert any((tmp_path / "run" / "tb").iterdir())

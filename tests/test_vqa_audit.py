@@ -90,8 +90,8 @@ def test_corrupted_answers_are_caught(data, offline):
                                           box.question, count=1))
     v = auditor.audit(invented)
     assert v.verdict == "hallucinated" and "blue" in v.reason and "sponge" in v.reason
-    v = auditor.audit(_with(box, question=re.sub(r"frame \d+", "frame 99", box.question)))
-    assert v.verdict == "hallucinated" and "frame 99" in v.reason
+    v = auditor.audit(_with(box, question=re.sub(r"frame \d+", "frame 9999", box.question)))
+    assert v.verdict == "hallucinated" and "frame 9999" in v.reason
     assert auditor.audit(_with(box, question="Where was cover 7 in frame 2 in the wrist camera?")).verdict == "hallucinated"
 
     assert auditor.audit(_with(box, answer="N/A")).verdict == "na"
