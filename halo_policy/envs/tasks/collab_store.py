@@ -230,7 +230,10 @@ class CollabStoreExpert(ScriptedExpert):
             yield from self.hold(1)
         yield from self.wander(self.rng.integers(c.robot_wait[0], c.robot_wait[1] + 1), LEFT_LOW, LEFT_HIGH)
         self.mark_decision()  # purple or green first: how many did the partner store?
-        for body in task.pile[: max(0, c.total - self.belief["partner_blocks"])] + ["green"]:
+        # purple blocks nearest the hole first: a rule the policy can see (a random order among identical
+        # blocks makes the demonstrations multimodal; StoreNObjects' expert says what that cost)
+        pile = sorted(task.pile, key=lambda b: float(np.linalg.norm(self.env.body_pos(b)[:2] - task.bin_xy)))
+        for body in pile[: max(0, c.total - self.belief["partner_blocks"])] + ["green"]:
             yield from self.grasp_body(body, lift_z=PICK_Z)
             yield from self.release_at(task.drop_point(), lift_z=CARRY_Z)
         yield from self.hold(3)

@@ -178,7 +178,11 @@ class StoreNObjectsExpert(ScriptedExpert):
             remaining = task.on_table()  # seen; how many went into the bin must be remembered
             if not remaining or (stored and M - len(remaining) >= N):
                 break
-            yield from self.grasp_body(remaining[self.rng.integers(len(remaining))], lift_z=CARRY_Z)
+            # the block nearest the hole: a rule the policy can see. A random pick among identical
+            # blocks made the demonstrations multimodal, and a policy regressing them (l1) closed
+            # its fingers between two blocks (the v1 oracle: 43 of 50 episodes missed a block)
+            nearest = min(remaining, key=lambda n: float(np.linalg.norm(self.env.body_pos(n)[:2] - task.bin_xy)))
+            yield from self.grasp_body(nearest, lift_z=CARRY_Z)
             yield from self.drop_into(task.bin_xy + self.rng.uniform(-0.01, 0.01, 2))
             stored += 1
         yield from self.press("button")
