@@ -221,7 +221,7 @@ class Scene:
 
 def _gripper_xml(prefix: str, home, cameras: bool, image_size: int, finger_open: float = FINGER_OPEN,
                  finger_half_width: float = FINGER_HALF_WIDTH) -> str:
-    # behind the palm (the fingers are 6 cm wide), looking down and ahead past them
+    # behind the palm (the fingers are 7 cm wide), looking down and ahead past them
     cam = (f'<camera name="wrist" pos="0 -0.08 0.0" xyaxes="1 0 0 0 0.94 0.34" fovy="75"/>' if cameras else "")
     return f"""
     <body name="{prefix}_mount" pos="{_v(home)}">
