@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -151,11 +152,27 @@ def _cmd_train(args) -> None:
         _write_json(Path(args.out) / "train_summary.json", result)
 
 
+def _check_eval_out(out: Path) -> None:
+    """`halo eval --out` writes a new file or replaces an earlier evaluation, nothing else (not a run's
+    config.json, not a directory)."""
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; give the results JSON's file name, e.g. {out / 'eval.json'}")
+    if out.exists():
+        try:
+            earlier = json.loads(out.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            earlier = None
+        if not (isinstance(earlier, dict) and "success_rate" in earlier and "episodes" in earlier):
+            raise ValueError(f"--out {out} exists and is not an evaluation written by `halo eval`; "
+                             "choose a new file")
+
+
 def _cmd_eval(args) -> None:
     from halo_policy.eval.metrics import format_summary as format_eval
     from halo_policy.eval.runner import evaluate
 
-    result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers,
+    _check_eval_out(Path(args.out))  # before the evaluation: a refused --out would lose it
+    result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers, seed=args.seed,
                       video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
                       progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
                       stress=args.stress, replan=args.replan)
@@ -179,7 +196,7 @@ def _cmd_vqa(args) -> None:
                     response_format=args.response_format, cache_dir=Path(args.cache) if args.cache else None,
                     pipeline=args.pipeline, images=args.images, timeout_s=args.timeout)
     spec = VQASpec(data=Path(args.data), out=Path(args.out), backend=args.backend, seed=args.seed,
-                   **({"questions_per_episode": args.questions_per_episode} if args.questions_per_episode else {}),
+                   **({} if args.questions_per_episode is None else {"questions_per_episode": args.questions_per_episode}),
                    episodes=args.episodes, workers=args.workers,
                    summary=Path(args.summary) if args.summary else None, llm=llm,
                    perception=args.perception, perception_options=_parse_options(args.perception_option),
@@ -476,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--task", default=None, help="defaults to the run's task")
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--seed", type=int, default=None,
+                    help="episode i uses seed SEED + i (default 1000000, disjoint from collection's seeds)")
     ev.add_argument("--out", required=True, help="results JSON")
     ev.add_argument("--weights", default="last", choices=("best", "last"),
                     help="the last epoch's weights (default) or the best validation l1's")
@@ -644,7 +663,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"halo: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("halo: interrupted; rerun the same command to resume", file=sys.stderr)
+        again = "rerun it with --resume to continue" if args.fn is _cmd_train and not args.resume else \
+            "rerun the same command to resume"
+        print(f"halo: interrupted; {again}", file=sys.stderr)
         return 130
     return 0
 

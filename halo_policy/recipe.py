@@ -2,7 +2,8 @@
 unless a command is told otherwise. `halo collect`, `halo eval`, `halo run` and `halo bench` read it
 here, so a user who types the README's commands gets the best recipe we have measured.
 
-Chosen by closed-loop success (README, "Demonstrations recorded at every control step"; issue 34):
+Chosen by closed-loop success (docs/experiments/2026-12-every-step-demonstrations-v0.md,
+2026-12-returntocontainer-corrections-v0.md and 2026-12-returntocontainer-fix-v0.md; issue 34):
 - frames recorded at every control step give 8x more distinct training queries from the same
   episodes (the memory still takes every 8th frame), and let the policy be queried between strides;
 - corrective demonstrations (every grasp and release first heads up to 4 cm off, then corrects)

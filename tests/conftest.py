@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import gc
 import importlib.util
+import os
 import socket
 import time
 from pathlib import Path
 
-import pytest
+# one torch thread, in this process and the ones tests start: on a busy 2-core machine two threads per
+# process wait on each other, and the suite's time must not blow up there
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
 
 LLM_API_KEY = "halo-test-key"
 

@@ -16,6 +16,8 @@ from halo_policy.data.collect import CollectionSpec, collect
 from halo_policy.eval import runner
 from tests.test_eval import StandInBackbone, make_run
 
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
+
 TASK = "RetrieveObject-v1"
 
 
@@ -83,7 +85,7 @@ def test_toy_config_refuses_bad_grids():
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos")
-    collect(CollectionSpec(TASK, "quick", episodes=2, out=out, seed=300), progress=False)
+    collect(CollectionSpec(TASK, "quick", episodes=2, out=out, seed=300, frame_every=SPARSE), progress=False)
     return out
 
 
@@ -285,7 +287,7 @@ def test_shifted_images_keep_their_box_on_the_object():
 
 def test_probe_cli_writes_the_table_json_and_plot(tmp_path, capsys):
     data = tmp_path / "data"
-    collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310), progress=False)
+    collect(CollectionSpec(TASK, "quick", episodes=6, out=data, seed=310, frame_every=SPARSE), progress=False)
     out = tmp_path / "probe.json"
     assert cli.main(["probe", "--data", str(data), "--folds", "3", "--pixel-reader", "agentview/cup",
                      "--no-progress"]) == 2

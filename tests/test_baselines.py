@@ -19,6 +19,8 @@ from halo_policy.models.vision import build_backbone
 from halo_policy.train.dataset import load_episodes, make_batch, normalization_stats
 from halo_policy.train.loop import TrainSpec, train
 
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
+
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.25, "augment_copies": 0}
 TASK = "RetrieveObject-v1"
@@ -27,7 +29,7 @@ TASK = "RetrieveObject-v1"
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("baseline_data")
-    collect(CollectionSpec(TASK, "quick", episodes=3, out=out), progress=False)
+    collect(CollectionSpec(TASK, "quick", episodes=3, out=out, frame_every=SPARSE), progress=False)
     return out
 
 

@@ -27,6 +27,7 @@ def test_collect_writes_episodes_and_rates(dataset):
     assert store.existing_indices() == [0, 1, 2]
     manifest = store.read_manifest()
     assert manifest["task"] == TASK and manifest["preset"] == "quick"
+    assert (manifest["frame_every"], manifest["corrections"]) == (recipe.FRAME_EVERY, recipe.CORRECTIONS)  # the recipe
     for key in ("expert_success_rate", "reactive_success_rate"):
         assert 0.0 <= manifest[key] <= 1.0 and manifest[key] == summary[key]
     with store.open_episode(1) as ep:
@@ -59,6 +60,7 @@ def test_other_task_in_directory_is_refused(dataset, capsys):
 @pytest.mark.parametrize("argv, needle", [
     (["collect", "--task", "NoSuch-v0", "--episodes", "1", "--out", "x"], "NoSuch-v0"),
     (["collect", "--task", TASK, "--episodes", "0", "--out", "x"], "--episodes"),
+    (["collect", "--task", TASK, "--episodes", "1", "--out", "x", "--frame-every", "3"], "divide the memory stride"),
     (["data", "info", "/nonexistent/dataset"], "/nonexistent/dataset"),
 ])
 def test_bad_input_gives_one_clear_line(argv, needle, capsys, tmp_path, monkeypatch):

@@ -138,6 +138,23 @@ def test_retrieve_object_k_is_configurable():
     assert env.task.hidden["num_slots"] == 3
 
 
+
+def test_red_block_is_hidden_from_the_covers_coming_down_until_its_cover_is_lifted(episodes):
+    """The events that bound VQA's "hidden under a cover" phase agree with what the cameras see
+    (segmentation, both cameras): no pixel of the red block between them, pixels soon after."""
+    ep = episodes["RetrieveObject-v1"][0]
+    step = {e["name"]: int(e["step"]) for e in ep.events}
+    lowered, lifted = step["covers_lowered"], step["target_cover_lifted"]
+    assert [n for n, st in step.items() if n.startswith("lifted_cover")] and all(
+        st == lifted for n, st in step.items() if n.startswith("lifted_cover"))  # the expert lifts the right one
+    red = ep.object_names.index("target")
+    seen = ep.object_pixels[:, :, red].sum(axis=1)  # per frame, over the cameras
+    # the event fires as the cover passes 3 cm, a few pixels of the block show in the frame before
+    hidden = (ep.frame_steps > lowered) & (ep.frame_steps < lifted - 8)
+    assert hidden.any() and seen[hidden].sum() == 0
+    soon = (ep.frame_steps > lifted) & (ep.frame_steps <= lifted + 32)
+    assert seen[soon].max() > 0, "the red block stays hidden after its cover was lifted"
+
 AIMS = [(0.03, 0.0), (-0.03, 0.0), (0.0, 0.03), (0.0, -0.03), (0.03, 0.03), (-0.03, -0.03), (0.03, -0.03),
         (-0.03, 0.03)]
 

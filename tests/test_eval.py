@@ -307,10 +307,24 @@ def test_replanning_between_the_training_frames_is_flagged():
 def test_training_seeds_refused(stand_in_run):
     with pytest.raises(ValueError, match=r"training seeds \[0, 100\)"):
         evaluate(stand_in_run, episodes=2, seed=50, progress=False, max_steps=MAX_STEPS)
-    with pytest.raises(ValueError, match="seed 98 .*inside the training seeds"):  # 98, 99 clash; 100 not
+    with pytest.raises(ValueError, match=r"seed 98 .*inside the training seeds.*pass --seed 100"):  # 99 too
         evaluate(stand_in_run, episodes=3, seed=98, progress=False, max_steps=MAX_STEPS)
     ok = evaluate(stand_in_run, episodes=1, seed=100, progress=False, max_steps=STRIDE)  # just past them
     assert ok["episodes"][0]["seed"] == 100 and ok["episodes"][0]["queries"] == 1
+
+
+def test_eval_out_that_is_a_directory_or_another_file_is_refused_before_evaluating(stand_in_run, tmp_path,
+                                                                                   capsys, monkeypatch):
+    from halo_policy import cli
+
+    monkeypatch.setattr(runner, "evaluate", lambda *a, **k: pytest.fail("evaluated before --out was checked"))
+    config = stand_in_run / "config.json"
+    before = config.read_bytes()
+    for out, needle in ((tmp_path, "is a directory"), (config, "not an evaluation written by `halo eval`")):
+        assert cli.main(["eval", "--run", str(stand_in_run), "--episodes", "1", "--out", str(out), "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err
+    assert config.read_bytes() == before
 
 
 def test_other_task_refused(stand_in_run):

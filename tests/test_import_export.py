@@ -20,6 +20,8 @@ from halo_policy.data import DatasetStore, read_episode, validate_dataset
 from halo_policy.data.importers import DataImportError, ImportSpec, run_import
 from lerobot_format import LeRobotReader, write_lerobot
 
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
+
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 TWO_STEPS = {"epochs": 1, "batch_size": 1, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.34,
              "augment_copies": 0}
@@ -212,7 +214,7 @@ def recorded(tmp_path_factory):
     from halo_policy.vqa import VQASpec, generate_vqa
 
     out = tmp_path_factory.mktemp("recorded")
-    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=2, out=out), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=2, out=out, frame_every=SPARSE), progress=False)
     generate_vqa(VQASpec(data=out, out=out / "vqa.jsonl.gz", questions_per_episode=40))
     return out
 

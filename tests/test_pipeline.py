@@ -19,8 +19,10 @@ def test_job_runs_every_stage_and_resumes(tmp_path):
     task = report["tasks"]["RetrieveObject-v1"]
     assert task["demonstrations"]["episodes"] == 3 and task["vqa"]["kept"] > 0
     for policy in ("halo", "no_memory"):
-        assert 0.0 <= task["policies"][policy]["success_rate"] <= 1.0
-        assert (tmp_path / "runs" / "RetrieveObject-v1" / policy / "eval.json").is_file()
+        evaluated = json.loads((tmp_path / "runs" / "RetrieveObject-v1" / policy / "eval.json").read_text())
+        outcomes = [e["success"] for e in evaluated["episodes"]]
+        assert len(outcomes) == 2  # the report's rate is the evaluation's, episode by episode
+        assert task["policies"][policy]["success_rate"] == sum(outcomes) / len(outcomes)
     assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(report, default=str))
     assert (tmp_path / "report.png").stat().st_size > 1000
     assert "RetrieveObject-v1" in format_report(report)

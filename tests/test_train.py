@@ -11,10 +11,11 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from halo_policy import recipe
 from halo_policy.data.collect import CollectionSpec, collect
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.loop import TRAIN_PRESETS, TrainConfig, TrainSpec, train
+
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
 
 TINY = {"d_model": 32, "n_local_layers": 1, "n_retrieval_layers": 1, "text_buckets": 256, "horizon": 8}
 FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_fraction": 0.25}
@@ -23,7 +24,7 @@ FAST = {"batch_size": 2, "queries_per_episode": 4, "warmup_epochs": 1, "val_frac
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("train_data")
-    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=4, out=out), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=4, out=out, frame_every=SPARSE), progress=False)
     return out
 
 
@@ -39,7 +40,7 @@ def test_run_directory_and_loss(data, tmp_path):
     config = json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())
     assert config["policy"]["policy"] == "halo" and config["train"]["epochs"] == 3
     assert config["data"]["task"] == "RetrieveObject-v1" and config["data"]["train_seeds"] == [0, 4]
-    assert config["data"]["frame_every"] == recipe.FRAME_EVERY  # the collector's default, for `halo eval --replan`
+    assert config["data"]["frame_every"] == SPARSE  # what the demonstrations recorded, for `halo eval --replan`
     assert set(config["data"]["train_episodes"]).isdisjoint(config["data"]["val_episodes"])
     assert result["steps"] == 3 * 2 and result["best_val_l1"] < 5.0
     assert any((tmp_path / "run" / "tb").iterdir())
@@ -60,6 +61,8 @@ def test_early_stopping_and_the_quick_preset_that_never_stops_early(data, tmp_pa
     assert full["epochs"] == 4 and full["stop"] != "early_stop"
     with pytest.raises(ValueError, match="early_stop_epochs"):
         TrainConfig(early_stop_epochs=-1)
+    with pytest.raises(ValueError, match="max_minutes must be >= 0, got -1"):  # 0 is no limit, -1 is a typo
+        TrainConfig(max_minutes=-1)
 
 
 def test_resume_continues_exactly(data, tmp_path, monkeypatch):
@@ -84,6 +87,36 @@ def test_resume_continues_exactly(data, tmp_path, monkeypatch):
     assert a.keys() == b.keys()
     for key in a:
         assert (a[key] == b[key]).all(), key
+
+
+class _RunsCode:
+    """Unpickling this calls os.system: what a crafted trainer_state.pt in a received run would do."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_crafted_or_truncated_trainer_state_is_refused_and_runs_nothing(data, tmp_path):
+    import torch
+
+    run(data, tmp_path / "run", epochs=1)
+    state = tmp_path / "run" / ckpt.STATE
+    marker = tmp_path / "ran"
+    torch.save({"loop": _RunsCode(marker)}, state)
+    with pytest.raises(ckpt.CheckpointError, match="trainer_state.pt is not a trainer state"):
+        run(data, tmp_path / "run", epochs=1, resume=True)
+    assert not marker.exists()
+    good = tmp_path / "good.pt"
+    run(data, tmp_path / "other", epochs=1)
+    good.write_bytes((tmp_path / "other" / ckpt.STATE).read_bytes())
+    state.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(ckpt.CheckpointError, match="cannot resume: .*trainer_state.pt"):
+        run(data, tmp_path / "run", epochs=1, resume=True)
 
 
 def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_path):
@@ -128,7 +161,7 @@ def test_dataset_without_cache_gets_one_built_and_stale_cache_is_rebuilt(data, t
     import shutil
 
     shutil.copytree(data, extra)
-    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=extra), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=extra, frame_every=SPARSE), progress=False)
     with pytest.raises(CacheError, match="episode_000004"):
         open_cache(extra, backbone.identity(), 64)
 
@@ -255,7 +288,7 @@ def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
 
     other = tmp_path / "other"
     shutil.copytree(data, other)
-    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=other), progress=False)
+    collect(CollectionSpec("RetrieveObject-v1", "quick", episodes=5, out=other, frame_every=SPARSE), progress=False)
     with pytest.raises(ValueError, match="another dataset"):
         train(TrainSpec(data=other, out=tmp_path / "run", progress=False, vqa=questions, policy_overrides=TINY,
                         train_overrides=FAST | {"epochs": 1}))

@@ -22,6 +22,8 @@ from halo_policy.envs import task_ids
 from halo_policy.vqa import FAMILIES, LLMConfig, VQAError, VQASpec, generate_vqa, load_vqa
 from halo_policy.vqa.io import VQARecord, read_header
 
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
+
 QUESTIONS = 150  # per episode: every family shows up, a run takes well under a second
 
 
@@ -29,7 +31,7 @@ QUESTIONS = 150  # per episode: every family shows up, a run takes well under a 
 def datasets(tmp_path_factory):
     root = tmp_path_factory.mktemp("vqa_data")
     for task in task_ids():
-        collect(CollectionSpec(task, "quick", episodes=2, out=root / task, seed=11), progress=False)
+        collect(CollectionSpec(task, "quick", episodes=2, out=root / task, seed=11, frame_every=SPARSE), progress=False)
     return root
 
 
@@ -205,6 +207,14 @@ def test_question_file_from_another_dataset_is_refused(datasets, offline_runs, c
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "refusing to overwrite" in err
     assert path.read_bytes() == before
+
+
+def test_zero_questions_per_episode_is_refused_not_taken_for_the_default(datasets, tmp_path, capsys):
+    out = tmp_path / "q.jsonl.gz"
+    rc = main(["vqa", "--data", str(datasets / "RetrieveObject-v1"), "--out", str(out), "--questions-per-episode", "0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--questions-per-episode must be >= 1, got 0" in err
+    assert not out.exists()
 
 
 def test_dataset_without_annotations_is_refused_and_nothing_written(datasets, tmp_path, capsys):

@@ -19,6 +19,8 @@ from halo_policy.vqa.io import VQARecord, read_header
 from halo_policy.vqa.prompts import single_prompt_messages
 from halo_policy.vqa.tasks import profile_for
 
+SPARSE = 8  # frames once a stride: these tests do not test the recipe's every-step frames, and run 8x less
+
 QUESTIONS = 150
 
 
@@ -26,7 +28,7 @@ QUESTIONS = 150
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("audit_data")
     for task in task_ids():
-        collect(CollectionSpec(task, "quick", episodes=1, out=root / task, seed=3), progress=False)
+        collect(CollectionSpec(task, "quick", episodes=1, out=root / task, seed=3, frame_every=SPARSE), progress=False)
     # a short-framed HeatStove dataset keeps the single prompt (the whole trajectory) small for SmolLM2
     collect(CollectionSpec("HeatStove-v1", "quick", episodes=1, out=root / "heat_sparse", seed=3, frame_every=48),
             progress=False)

@@ -41,12 +41,16 @@ class CollectionSpec:
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config
+        from halo_policy.envs.rollout import MEMORY_STRIDE
 
         get_spec(self.task)  # unknown task ids raise with the list of known ones
         resolve_config(self.task, self.preset, **self.env_options())  # unknown presets, bad values raise
         for name in ("episodes", "workers", "frame_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if MEMORY_STRIDE % self.frame_every and self.frame_every % MEMORY_STRIDE:
+            raise ValueError(f"--frame-every must divide the memory stride ({MEMORY_STRIDE}): 1, 2, 4 or 8 (or be a "
+                             f"multiple of it, frames for VQA only, which training refuses); got {self.frame_every}")
         if self.image_size not in (64, 96):
             raise ValueError(f"--image-size must be 64 or 96, got {self.image_size}")
         if self.seed < 0:

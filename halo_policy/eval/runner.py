@@ -493,7 +493,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         clash = [s for s in seeds if lo <= s < hi]
         if clash:
             raise ValueError(f"evaluation seed {clash[0]} (of {len(clash)}) lies inside the training seeds "
-                             f"[{lo}, {hi}); choose a seed >= {hi} or one with seed + episodes <= {lo}")
+                             f"[{lo}, {hi}); pass --seed {hi} or larger (or one with seed + episodes <= {lo})")
     name, backbone_weights = _backbone_fields(data)
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
     if replan is None:  # the recipe's, where the training frames cover its offsets

@@ -3,7 +3,7 @@
 With a box reader (models/box_reader.py) the policy has, for every frame it saw, camera and slot, a
 read box; the reader places StoreNObjects' agent-view blocks in 0.95 of new frames. Yet the text head,
 writing those boxes out as digits, stayed at the blind baseline, even on its training episodes
-(docs/vqa.md): copying a past entry's coordinates to within a pixel through attention and an output
+(docs/experiments/2026-12-vqa-box-copy-v0.md): copying a past entry's coordinates to within a pixel through attention and an output
 layer is not what it learns. So a copy token in the answer vocabulary stands for a whole box, and
 where the head emits it a pointer picks the read to copy: the head's state, with the time code of the
 frame the question names, scored against a key made of each read's frame time code, camera, slot and
@@ -16,7 +16,7 @@ not only the entries the top-k retrieval picks: it costs one dot product per rea
 Box relation (`PolicyConfig.box_relation`, with the copy): whether one object was left or right of
 (above or below) another in a past frame is a comparison of two reads. With the copy, the answers no
 longer write coordinates, and HeatStove's left/right answers fell to blind in every run with it
-(docs/vqa.md). So two more pointers, one per object the question names, soft-pick a read each; the
+(docs/experiments/2026-12-vqa-box-copy-v0.md). So two more pointers, one per object the question names, soft-pick a read each; the
 difference of the picked boxes' centres, through a gate of the head's state, adds to the logits of
 the four relation words at the answer's first token (the answers are one word). Training points them
 at reads that overlap the two objects' true boxes.
@@ -24,7 +24,7 @@ at reads that overlap the two objects' true boxes.
 The two pointers pick one pair of reads per camera, and a weight of the head's state mixes the
 cameras' answers. It was meant to let a wrist question about ReturnToContainer's plates be answered
 in the agent view, where the plates never move; trained, the mixture leans on the wrist, whose
-pointers find the named plate in 0.93 of the test pairs (docs/vqa.md).
+pointers find the named plate in 0.93 of the test pairs (docs/experiments/2026-12-vqa-box-copy-v0.md).
 """
 
 from __future__ import annotations

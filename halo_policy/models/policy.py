@@ -83,15 +83,17 @@ class PolicyConfig:
     # spatial-softmax keypoints per camera (robomimic's visual core; 0: none): each a learned score
     # map over the token grid whose expected (x, y) joins the camera embedding. Frozen features place
     # the block only to within a token (16 px); these interpolate between tokens. ReturnToContainer,
-    # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7 (README)
+    # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7
+    # (docs/experiments/2026-12-hand-localisation-v0.md)
     keypoints: int = 32
     # tokens the instruction (or a VQA question) is pooled into, each a learned query over its Qwen3
     # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
-    # did not help on HeatStove and cost a quarter of the epochs (docs/vqa.md)
+    # did not help on HeatStove and cost a quarter of the epochs (docs/experiments/2026-12-vqa-text-tokens-v0.md)
     text_tokens: int = 1
     # self-attention blocks over the question's (or instruction's) tokens before the pooling, so each
     # token is read in its context: on HeatStove (two seeds) it lifted counting, events and time
-    # frames by 2-15 points, on RetrieveObject it cost 9 points of counting (docs/vqa.md)
+    # frames by 2-15 points, on RetrieveObject it cost 9 points of counting
+    # (docs/experiments/2026-12-vqa-text-layers-v0.md)
     text_layers: int = 0
     # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
     # query's readout, this many numbers: the annotated objects' positions from the hand
@@ -132,12 +134,12 @@ class PolicyConfig:
     box_reader_stems: tuple[str, ...] = ()
     # with the box reader, the text head writes each box of an answer as one copy token, and a
     # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
-    # boxes stayed at the blind baseline even on the training episodes (docs/vqa.md)
+    # boxes stayed at the blind baseline even on the training episodes (docs/experiments/2026-12-vqa-box-copy-v0.md)
     box_copy: bool = False
     # with the copy, two more pointers pick the reads of the two objects a left/right (above/below)
     # question names, in each camera, and the difference of their centres adds to the answer's logits
     # (models/box_copy.py): with the copy alone those answers stayed at blind on HeatStove; with it
-    # they reach 0.99 there (docs/vqa.md)
+    # they reach 0.99 there (docs/experiments/2026-12-vqa-box-relation-v0.md)
     box_relation: bool = False
 
     def __post_init__(self):

@@ -81,7 +81,14 @@ def save_trainer_state(path: Path, state: dict[str, Any]) -> None:
 def load_trainer_state(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"cannot resume: {path} is missing")
-    return torch.load(path, map_location="cpu", weights_only=False)
+    # weights_only: the unpickler builds tensors, containers and numbers only, so a crafted file in a
+    # received run directory cannot run code on `--resume` (nor can `halo bench` or `halo run`, which resume)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError for a forbidden global, RuntimeError/EOFError when truncated
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"cannot resume: {path} is not a trainer state written by `halo train` "
+                              f"(refused to load it: {reason})") from None
 
 
 def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | None = None):

@@ -62,7 +62,7 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.vqa_schedule not in VQA_SCHEDULES:
             raise ValueError(f"TrainConfig.vqa_schedule must be one of {VQA_SCHEDULES}, got {self.vqa_schedule!r}")
-        for name in ("vqa_weight", "object_weight"):
+        for name in ("vqa_weight", "object_weight", "max_minutes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.early_stop_epochs < 0:

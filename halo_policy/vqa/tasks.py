@@ -44,7 +44,7 @@ class TaskProfile:
     # (describe.number_by_place); "plate 0" is then the leftmost plate
     numbered_by_place: tuple[str, ...] = ()
     # offline backend: query frames drawn per episode by default, so that 50 quick-preset
-    # demonstrations give the paper's 20k-30k kept pairs (measured; docs/vqa.md)
+    # demonstrations give the paper's 20k-30k kept pairs (measured; docs/experiments/2026-12-vqa-kept-pairs-v0.md)
     offline_draws: int = 2000
 
     # -- objects
@@ -103,8 +103,10 @@ PROFILES: dict[str, TaskProfile] = {
         stems={"target": "red block", "distractor": "distractor block"},
         distractors=("distractor",),
         events={"covers_lowered": "the covers come down over the red block",
-                "lifted_cover{i}": "the robot lift cover {i}"},
-        phases=(Phase("covers_lowered", None, "was the red block hidden under a cover"),),
+                "lifted_cover{i}": "the robot lift cover {i}",
+                "target_cover_lifted": "the robot lift the cover over the red block"},
+        # hidden from the covers' coming down until the cover over it is lifted (to the end if never)
+        phases=(Phase("covers_lowered", "target_cover_lifted", "was the red block hidden under a cover"),),
     ),
     "ReturnToContainer-v1": TaskProfile(
         offline_draws=1500,

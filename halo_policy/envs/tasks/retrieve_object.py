@@ -130,7 +130,9 @@ class RetrieveObject(Task):
                 if self.env.body_pos(f"cover{i}")[2] > 0.03:
                     self.lifted = i
                     self.event(f"lifted_cover{i}")
-                    if i != self.hidden["target_slot"]:
+                    if i == self.hidden["target_slot"]:
+                        self.event("target_cover_lifted")  # the red block is no longer hidden (VQA's phase)
+                    else:
                         self.failed = True
             return
         target = self.env.body_pos("target")
