@@ -18,7 +18,7 @@ import numpy as np
 
 import halo_policy.envs  # noqa: F401
 from halo_policy.envs import make_env, task_ids
-from halo_policy.envs.rollout import MEMORY_STRIDE, run_expert
+from halo_policy.data.rollout import MEMORY_STRIDE, run_expert
 
 ENTRIES_PER_STRIDE = 3  # two cameras + the actions
 DESIGN_ENTRIES = {"RetrieveObject-v1": 192, "ReturnToContainer-v1": 192, "StoreNObjects-v1": 768,

@@ -18,7 +18,7 @@ import numpy as np
 
 import halo_policy.envs  # noqa: F401
 from halo_policy.envs import make_env, task_ids
-from halo_policy.envs.rollout import run_expert
+from halo_policy.data.rollout import run_expert
 from halo_policy.envs.stressors import DEFAULT_STRESS, StressedEnv, Stressors
 
 LEVELS = {

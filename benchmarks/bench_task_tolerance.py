@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 import halo_policy.envs  # noqa: F401
 from halo_policy.envs import make_env, resolve_config, task_ids
-from halo_policy.envs.rollout import run_expert
+from halo_policy.data.rollout import run_expert
 from halo_policy.eval.metrics import wilson_interval
 
 SEED0 = 20000

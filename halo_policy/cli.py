@@ -107,9 +107,10 @@ def _cmd_data_export(args) -> None:
 
 def _cmd_encode(args) -> None:
     from halo_policy.data.feature_cache import encode_dataset, format_encode_summary
+    from halo_policy.models.vision import build_backbone
 
     _require_dataset(args.data)
-    summary = encode_dataset(args.data, backbone=args.backbone, weights=args.weights, batch_size=args.batch_size,
+    summary = encode_dataset(args.data, build_backbone(args.backbone, args.weights), batch_size=args.batch_size,
                              progress=not args.no_progress)
     print(format_encode_summary(summary))
 

@@ -122,7 +122,7 @@ class HaloPolicy:
 
         import warnings
 
-        from halo_policy.eval.runner import (ClosedLoopAgent, _backbone_fields, load_backbone,
+        from halo_policy.eval.runner import (ClosedLoopAgent, backbone_fields, load_backbone,
                                              untrained_offsets_warning, weights_file)
         from halo_policy.train.checkpoint import load_policy
 
@@ -134,7 +134,7 @@ class HaloPolicy:
         data = run_config.get("data") or {}
         if "backbone" not in data:
             raise ValueError(f"{run}/config.json has no data.backbone: cannot rebuild the frozen image encoder")
-        name, bb_weights = _backbone_fields(data)
+        name, bb_weights = backbone_fields(data)
         backbone = load_backbone(name, bb_weights)
         if config.device != "cpu":
             policy.to(config.device)

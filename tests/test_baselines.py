@@ -77,7 +77,7 @@ def test_policy_loss_falls_and_it_runs_in_closed_loop(name, data, episodes, tmp_
 def test_oracle_features_of_a_stored_episode_match_the_live_env(data):
     """Training reads the oracle from the stored hidden variable and events, the closed loop from
     the env: the same numbers, at every step of an expert episode."""
-    from halo_policy.envs.rollout import run_expert
+    from halo_policy.data.rollout import run_expert
 
     for task_id in ("StoreNObjects-v1", "HeatStove-v1", "RetrieveObject-v1", "ReturnToContainer-v1"):
         env = make_env(task_id, "quick", render_every=10**9)

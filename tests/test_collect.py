@@ -156,7 +156,7 @@ def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
     import numpy as np
 
     from halo_policy.envs.experts import CLOSED, ScriptedExpert
-    from halo_policy.envs.rollout import record_expert_episode
+    from halo_policy.data.rollout import record_expert_episode
 
     original, targets = ScriptedExpert.move_to, []
 

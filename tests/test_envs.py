@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 import halo_policy.envs  # noqa: F401  (registers the tasks)
 from halo_policy.envs import make_env, resolve_config, task_ids
-from halo_policy.envs.rollout import record_expert_episode, run_expert
+from halo_policy.data.rollout import record_expert_episode, run_expert
 from halo_policy.models.policy import PolicyConfig
 
 TASKS = task_ids()

@@ -307,7 +307,7 @@ def test_interrupted_build_leaves_no_cache(dataset: Path, backbone: FrozenBackbo
 
 
 def test_encode_dataset_summary(dataset: Path) -> None:
-    summary = encode_dataset(dataset, "efficientnet_lite0", batch_size=8, progress=False)
+    summary = encode_dataset(dataset, build_backbone("efficientnet_lite0"), batch_size=8, progress=False)
     assert not summary["reused"] and summary["frames_encoded"] == sum(FRAMES) * len(CAMERAS)
     assert summary["images_per_s"] > 0 and summary["bytes"] > sum(FRAMES) * 2 * 16 * 112 * 2
     assert summary["cache_path"] == str(dataset / "cache" / "efficientnet_lite0@block10_64px")

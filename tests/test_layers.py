@@ -13,7 +13,8 @@ from pathlib import Path
 import halo_policy
 
 PACKAGE = Path(halo_policy.__file__).parent
-BASE = {"suite", "recipe", "workers", "plotting"}  # constants and small utilities: import nothing of ours
+BASE = {"suite", "recipe", "workers", "plotting", "answers"}  # constants and small utilities: nothing of ours
+BELOW_TRAIN = BASE | {"envs", "data", "vqa", "models", "baselines"}
 
 # what each part may import; the network (models) stands on the base alone: it knows no simulator,
 # no dataset and no question generator
@@ -23,30 +24,19 @@ ALLOWED: dict[str, set[str]] = {
     "data": BASE | {"envs"},
     "vqa": BASE | {"envs", "data"},
     "models": BASE,
-    "train": BASE | {"envs", "data", "vqa", "models"},
-    "eval": BASE | {"envs", "data", "vqa", "models"},
-    "analysis": BASE | {"envs", "data", "vqa", "models", "train", "eval"},
-    "deploy": BASE | {"envs", "data", "models", "train", "eval"},
-    "stages": BASE | {"envs", "data", "vqa", "models", "train", "eval"},
-    "pipeline": BASE | {"envs", "data", "vqa", "models", "train", "eval", "stages"},
-    "bench": BASE | {"envs", "data", "vqa", "models", "train", "eval", "stages"},
-    "cli": BASE | {"envs", "data", "vqa", "models", "train", "eval", "analysis", "deploy", "stages",
-                   "pipeline", "bench"},
+    "baselines": BASE | {"envs", "data", "vqa", "models"},
+    "train": BELOW_TRAIN,
+    "eval": BELOW_TRAIN | {"train"},
+    "analysis": BELOW_TRAIN | {"train", "eval"},
+    "deploy": BELOW_TRAIN | {"train", "eval"},
+    "stages": BELOW_TRAIN | {"train", "eval"},
+    "pipeline": BELOW_TRAIN | {"train", "eval", "stages"},
+    "bench": BELOW_TRAIN | {"train", "eval", "stages"},
+    "cli": BELOW_TRAIN | {"train", "eval", "analysis", "deploy", "stages", "pipeline", "bench"},
 }
 
 WRONG_TODAY = {
-    ("envs", "data"),  # envs/rollout.py records episodes into data's format
-    ("data", "models"),  # data/feature_cache.py builds the backbone itself
-    ("data", "vqa"),  # data/export_lerobot.py
-    ("models", "envs"),  # CAMERAS, a simulator constant, instead of the dataset's cameras
-    ("models", "vqa"),  # policy.py, box_copy.py, box_reader.py, memory_inputs.py: relation words, box format
-    ("eval", "train"),  # eval/runner.py loads checkpoints through train/checkpoint.py
-}
-PRIVATE_TODAY = {  # (importing file, module, name): another part's private helpers
-    ("deploy.py", "halo_policy.eval.runner", "_backbone_fields"),
-    ("analysis/drift.py", "halo_policy.eval.runner", "_backbone_fields"),
-    ("analysis/explain.py", "halo_policy.eval.runner", "_backbone_fields"),
-    ("analysis/explain.py", "halo_policy.eval.runner", "_Context"),
+    ("data", "vqa"),  # data/export_lerobot.py exports the question file beside the episodes
 }
 
 
@@ -101,5 +91,4 @@ def test_no_new_arrow_points_up_and_the_known_ones_are_still_listed_only_while_t
 
 def test_no_part_imports_another_parts_private_names():
     _, private = _arrows()
-    assert not private - PRIVATE_TODAY, f"private names imported across parts: {sorted(private - PRIVATE_TODAY)}"
-    assert not PRIVATE_TODAY - private, f"fixed, so remove them from PRIVATE_TODAY: {sorted(PRIVATE_TODAY - private)}"
+    assert not private, f"private names imported across parts: {sorted(private)}"

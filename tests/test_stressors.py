@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from halo_policy.envs import make_env
-from halo_policy.envs.rollout import run_expert
+from halo_policy.data.rollout import run_expert
 from halo_policy.envs.stressors import StressedEnv, Stressors
 
 TASK = "RetrieveObject-v1"

@@ -125,7 +125,7 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
     from tqdm import tqdm
 
     from halo_policy.data.store import DatasetStore
-    from halo_policy.eval.runner import EvalSpec, _backbone_fields, load_backbone, load_run, run_jobs
+    from halo_policy.eval.runner import EvalSpec, backbone_fields, load_backbone, load_run, run_jobs
 
     for name, value in (("episodes", episodes), ("workers", workers)):
         if value < 1:
@@ -136,7 +136,7 @@ def drift(run_dir, task: str | None = None, data=None, episodes: int = 10, bins:
     if not (data_dir / "episodes").is_dir():
         raise ValueError(f"no demonstrations at {data_dir!s}: give the dataset with --data")
     demos = _demonstrations(DatasetStore(data_dir), config, episodes, task)
-    name, bb_weights = _backbone_fields(dcfg)
+    name, bb_weights = backbone_fields(dcfg)
     spec = EvalSpec(run_dir=str(run_dir), task=task, preset=dcfg["preset"], image_size=int(dcfg["image_size"]),
                     backbone=name, backbone_weights=bb_weights, max_steps=max_steps, weights=weights)
     jobs = [{k: d[k] for k in ("seed", "proprio0", "positions0")} for d in demos]

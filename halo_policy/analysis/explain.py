@@ -148,14 +148,14 @@ def explain(run_dir, seed: int, task: str | None = None, out=None, weights: str 
     (default RUN/explain/seed_S). Returns the JSON-able result (also written as explain.json)."""
     from halo_policy.data.store import write_json
     from halo_policy.envs.base import CAMERAS
-    from halo_policy.eval.runner import EvalSpec, _backbone_fields, _Context, load_run, run_episode
+    from halo_policy.eval.runner import EvalSpec, backbone_fields, EvalContext, load_run, run_episode
 
     t0 = time.perf_counter()
     policy, config, dcfg, task = load_run(run_dir, task, weights)
     if not policy.config.use_memory:
         raise ValueError(f"run {run_dir} has no memory ({policy.config.policy}): there is nothing retrieved to show")
     out = Path(out) if out is not None else Path(run_dir) / "explain" / f"seed_{seed}"
-    name, bb_weights = _backbone_fields(dcfg)
+    name, bb_weights = backbone_fields(dcfg)
     spec = EvalSpec(run_dir=str(run_dir), task=task, preset=dcfg["preset"], image_size=int(dcfg["image_size"]),
                     backbone=name, backbone_weights=bb_weights, max_steps=max_steps, weights=weights)
     from halo_policy.eval.runner import load_backbone
@@ -165,7 +165,7 @@ def explain(run_dir, seed: int, task: str | None = None, out=None, weights: str 
     torch.set_num_threads(1)
     ctx = None
     try:
-        ctx = _Context(spec, policy, backbone)  # checks and warms up the agent first
+        ctx = EvalContext(spec, policy, backbone)  # checks and warms up the agent first
         recorder = SelectionRecorder(policy)
         capture = _Capture(policy, recorder)
         policy.predict_action_chunk = capture

@@ -41,7 +41,7 @@ class CollectionSpec:
 
     def __post_init__(self):
         from halo_policy.envs.registry import get_spec, resolve_config
-        from halo_policy.envs.rollout import MEMORY_STRIDE
+        from halo_policy.data.rollout import MEMORY_STRIDE
 
         get_spec(self.task)  # unknown task ids raise with the list of known ones
         resolve_config(self.task, self.preset, **self.env_options())  # unknown presets, bad values raise
@@ -81,7 +81,7 @@ def _env(task: str, preset: str, image_size: int, render_every: int, options: di
 
 
 def _record_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
-    from halo_policy.envs.rollout import record_expert_episode
+    from halo_policy.data.rollout import record_expert_episode
 
     env = _env(spec.task, spec.preset, spec.image_size, spec.frame_every, spec.env_options())
     ep = record_expert_episode(spec.task, spec.seed + index, spec.preset, frame_every=spec.frame_every, env=env,
@@ -98,7 +98,7 @@ def _record_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
 
 def _guess_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
     """The guessing expert on seed `seed + index`, no frames kept (rendering only at reset)."""
-    from halo_policy.envs.rollout import run_expert
+    from halo_policy.data.rollout import run_expert
 
     env = _env(spec.task, spec.preset, spec.image_size, 10**9, spec.env_options())
     return run_expert(env, spec.seed + index, reactive=True)

@@ -30,14 +30,25 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from halo_policy.data.store import DatasetError, DatasetStore, open_episode, parse_episode_index
 
-if TYPE_CHECKING:  # torch is imported only when something is encoded
-    from halo_policy.models.vision import FrozenBackbone
+
+
+class FrozenBackbone(Protocol):
+    """What the cache needs of an image encoder (`models.vision.FrozenBackbone` is one): the caller
+    builds it, so the data layer imports no network."""
+
+    feature_dim: int
+
+    def identity(self) -> str: ...  # names the cache folder: another encoder gets another cache
+
+    def num_tokens(self, image_size: tuple[int, int]) -> int: ...
+
+    def encode(self, images): ...  # uint8 (N, H, W, 3) -> (N, tokens, feature_dim) tensor
 
 CACHE_DIRNAME = "cache"
 INDEX_NAME = "index.json"
@@ -463,20 +474,15 @@ def build_cache(dataset_dir: str | os.PathLike[str], backbone: FrozenBackbone, b
 # ----------------------------------------------------------------------------- CLI helpers
 
 
-def encode_dataset(data_dir: str | os.PathLike[str], backbone: str | FrozenBackbone = "efficientnet_lite0",
-                   weights: str | os.PathLike[str] | None = None, batch_size: int = 128, progress: bool = True,
-                   *, force: bool = False) -> dict[str, Any]:
+def encode_dataset(data_dir: str | os.PathLike[str], backbone: FrozenBackbone, batch_size: int = 128,
+                   progress: bool = True, *, force: bool = False) -> dict[str, Any]:
     """Build (or reuse) the feature cache of ``data_dir``; returns a JSON-able summary.
 
     ``frames_encoded`` counts images run through the backbone in this call (frames x cameras;
     0 when the cache was up to date); ``images_per_s`` covers reading, encoding and writing.
     """
-    from halo_policy.models.vision import FrozenBackbone, build_backbone
-
-    t0 = time.perf_counter()
-    model = backbone if isinstance(backbone, FrozenBackbone) else build_backbone(backbone, weights)
     t1 = time.perf_counter()
-    cache, encoded, reused = _build(data_dir, model, batch_size, progress, force)
+    cache, encoded, reused = _build(data_dir, backbone, batch_size, progress, force)
     seconds = time.perf_counter() - t1
     return {
         "dataset": str(data_dir),
@@ -491,7 +497,6 @@ def encode_dataset(data_dir: str | os.PathLike[str], backbone: str | FrozenBackb
         "n_tokens": cache.n_tokens,
         "feature_dim": cache.feature_dim,
         "dtype": FEATURE_DTYPE.name,
-        "load_seconds": round(t1 - t0, 3),
         "seconds": round(seconds, 3),
         "images_per_s": round(encoded / seconds, 1) if encoded and seconds > 0 else 0.0,
         "bytes": cache.nbytes,

@@ -109,7 +109,8 @@ def load_run(run_dir, task: str | None = None, weights: str = "last"):
     return policy, config, data, data["task"]
 
 
-def _backbone_fields(data: dict) -> tuple[str, str | None]:
+def backbone_fields(data: dict) -> tuple[str, str | None]:
+    """(backbone name, weights file or None) from a run's config["data"] (older runs saved the name alone)."""
     bb = data["backbone"]
     if isinstance(bb, str):
         return bb, None
@@ -297,7 +298,7 @@ def run_episode(agent: ClosedLoopAgent, env, seed: int, record_frames: bool = Fa
     closes = GripperCloses()
     keyframe = None
     if agent.uses_memory_input:
-        from halo_policy.models.memory_inputs import memory_vectors
+        from halo_policy.baselines.memory_inputs import memory_vectors
     if agent.uses_keyframes:
         from halo_policy.envs.keyframes import KeyframeTracker
 
@@ -364,7 +365,9 @@ def write_video(frames: dict[str, np.ndarray], path: Path, every: int) -> Path:
 
 
 # --- one evaluation context per process ----------------------------------------------------------
-class _Context:
+class EvalContext:
+    """One evaluation's agent (policy and backbone, checked and warmed up) and env, in one process."""
+
     def __init__(self, spec: EvalSpec, policy=None, backbone=None):
         from halo_policy.train.checkpoint import load_policy
 
@@ -391,14 +394,14 @@ class _Context:
         self.env.close()
 
 
-_WORKER: _Context | None = None
+_WORKER: EvalContext | None = None
 
 
 def _init_worker(spec: EvalSpec) -> None:
     # one torch thread per worker: with two, each worker ran 4x slower on these machines
     torch.set_num_threads(1)
     global _WORKER
-    _WORKER = _Context(spec)
+    _WORKER = EvalContext(spec)
 
 
 def _worker_call(fn, job):
@@ -406,7 +409,7 @@ def _worker_call(fn, job):
     return fn(_WORKER, job)
 
 
-def _episode(ctx: _Context, seed: int) -> dict[str, Any]:
+def _episode(ctx: EvalContext, seed: int) -> dict[str, Any]:
     return ctx.episode(seed)
 
 
@@ -420,7 +423,7 @@ def run_jobs(spec: EvalSpec, fn, jobs: list, workers: int, policy, backbone, bar
         torch.set_num_threads(1)
         ctx = None
         try:
-            ctx = _Context(spec, policy, backbone)
+            ctx = EvalContext(spec, policy, backbone)
             for i, job in enumerate(jobs):
                 results[i] = fn(ctx, job)
                 bar.update()
@@ -494,7 +497,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         if clash:
             raise ValueError(f"evaluation seed {clash[0]} (of {len(clash)}) lies inside the training seeds "
                              f"[{lo}, {hi}); pass --seed {hi} or larger (or one with seed + episodes <= {lo})")
-    name, backbone_weights = _backbone_fields(data)
+    name, backbone_weights = backbone_fields(data)
     policy_cfg, stride = policy.config.to_dict(), policy.config.stride
     if replan is None:  # the recipe's, where the training frames cover its offsets
         replan = recipe.default_replan(stride, data.get("frame_every"))

@@ -17,7 +17,7 @@ QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
 TARGET_MASK = "target_mask"  # (B, Q, H) bool, False past the episode's end or on padding
-MEMORY_INPUT = "memory_input"  # (B, F, C, M) per-camera vectors in place of image features (models/memory_inputs.py)
+MEMORY_INPUT = "memory_input"  # (B, F, C, M) per-camera vectors in place of image features (baselines/memory_inputs.py)
 MEMORY_INPUT_NOW = "memory_input_now"  # closed loop: (B, C, M) the same for the current observation
 FRAME_KEY = "frame_key"  # (B, F) bool: the frame is a keyframe (hand_designed memory, envs/keyframes.py)
 KEYFRAME = "keyframe"  # closed loop: (B,) bool, the current observation is a keyframe

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from halo_policy.models.box_reader import box_iou
-from halo_policy.vqa.families import BOX_IOU, RELATION_WORDS
+from halo_policy.answers import BOX_IOU, RELATION_WORDS
 
 UNSEEN = -1e9  # the score of a read a question may not point at
 RELATION_SCALE = 4.0  # pixels of centre difference per unit of the relation's input (a margin is 3)

@@ -64,7 +64,7 @@ def reader_targets(boxes: np.ndarray, visible: np.ndarray, names: list[str], slo
     """One episode's annotated boxes (F, C, O, 4) and visibility (F, C, O) of objects `names` -> the
     reader's targets (F, C, S, 4) and visibility (F, C, S) for `slots`. The members of a look-alike stem
     fill that stem's slots left to right (then top to bottom) in each frame, as they are seen then."""
-    from halo_policy.vqa.tasks import split_index
+    from halo_policy.answers import split_index
 
     F, C = visible.shape[:2]
     out_boxes = np.zeros((F, C, len(slots), 4), np.float32)
@@ -106,7 +106,7 @@ class BoxReader(nn.Module):
 
     def __init__(self, num_cameras: int, slots: tuple[str, ...], stems: tuple[str, ...], size: int, width: int = 64):
         super().__init__()
-        from halo_policy.vqa.tasks import split_index
+        from halo_policy.answers import split_index
 
         cats = [split_index(s)[0] if split_index(s)[0] in stems else s for s in slots]
         self.categories = list(dict.fromkeys(cats))

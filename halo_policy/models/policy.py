@@ -27,7 +27,7 @@ from halo_policy.models.box_reader import BoxReader
 from halo_policy.models.text import encode_text
 from halo_policy.models.text_head import COPY_INDEX, AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MLP, MemoryTransformer
-from halo_policy.vqa.families import RELATION_WORDS
+from halo_policy.answers import RELATION_WORDS
 
 # where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
 PROPRIO_VELOCITY = (3, 4, 5)
@@ -72,7 +72,7 @@ class PolicyConfig:
     # layers still see the recent window
     keyframes_only: bool = False
     # what the memory's camera entries hold: "images" (the backbone's features), or per-camera vectors
-    # from the annotations (models/memory_inputs.py): "objects" (sam2act_pp), "text" (remember);
+    # from the annotations (baselines/memory_inputs.py): "objects" (sam2act_pp), "text" (remember);
     # training sets memory_input_dim from the data
     memory_input: str = "images"
     memory_input_dim: int = 0
@@ -452,7 +452,7 @@ class HaloPolicy(nn.Module):
         return t + self.proprio_mlp(self._proprio_in(proprio)) if with_proprio else t
 
     def embed_memory_inputs(self, vectors, proprio, steps):
-        """vectors (..., C, M) (models/memory_inputs.py), proprio (..., P), steps (...) -> (..., C, d)."""
+        """vectors (..., C, M) (baselines/memory_inputs.py), proprio (..., P), steps (...) -> (..., C, d)."""
         extra = self._extra(proprio, steps, self.config.memory_proprio)
         return self.entry_mlp(vectors) + extra[..., None, :] + self.entry_type[:self.config.num_cameras]
 
@@ -652,7 +652,7 @@ class HaloPolicy(nn.Module):
     def answer(self, batch: dict) -> list[list[str]]:
         """Greedy answers to the batch's questions, as text: (B, V) strings, a copied box where the
         head emitted the copy token (box_copy)."""
-        from halo_policy.vqa.describe import format_box
+        from halo_policy.answers import format_box
 
         if self.text_head is None:
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")

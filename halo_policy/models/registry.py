@@ -13,7 +13,7 @@
 - `sam2act_pp`: object-centric memory: the camera entries hold the annotated objects' box centres
   and visibility per camera (envs/object_centres.py) instead of image features; full attention.
 - `remember`: a memory of text: each camera entry is the stage-1 VQA text of what the camera saw,
-  embedded by all-MiniLM-L6-v2 (models/memory_inputs.py); full attention.
+  embedded by all-MiniLM-L6-v2 (baselines/memory_inputs.py); full attention.
 - `transformer_xl`: segment recurrence only: no retrieval layers' memory access; the local layers
   attend to the cached states of the last two segments (16 strides) of entries.
 - Controls: `no_memory` (the same network with an empty memory) and `oracle` (no memory, but the

@@ -39,7 +39,7 @@ class EpisodeArrays:
     vqa: list = field(default_factory=list)
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
-    memory_input: np.ndarray | None = None  # (F, C, M) models/memory_inputs.py (sam2act_pp, remember)
+    memory_input: np.ndarray | None = None  # (F, C, M) baselines/memory_inputs.py (sam2act_pp, remember)
     objects: np.ndarray | None = None  # (F, O*3) object_offsets at each frame (auxiliary object loss)
     pixels: np.ndarray | None = None  # (F, C, s, s, 3) uint8 downsampled frames (pixel keypoints)
     box_reads: np.ndarray | None = None  # (F, C, R) float32, the frozen box reader's reads of the frames
@@ -131,7 +131,7 @@ def _oracle_features(path, ep, frame_steps) -> np.ndarray:
 
 
 def _memory_input(path, ep, kind: str) -> np.ndarray:
-    from halo_policy.models.memory_inputs import memory_vectors
+    from halo_policy.baselines.memory_inputs import memory_vectors
 
     boxes, pixels = ep.read("object_boxes"), ep.read("object_pixels")
     if boxes.size == 0:

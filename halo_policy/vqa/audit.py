@@ -40,10 +40,11 @@ from typing import Any
 
 import numpy as np
 
+from halo_policy.answers import split_index
 from halo_policy.data.store import DatasetStore, write_json
 from halo_policy.vqa.families import FAMILIES
 from halo_policy.vqa.io import VQARecord, load_vqa
-from halo_policy.vqa.tasks import TaskProfile, event_words, profile_for, split_index
+from halo_policy.vqa.tasks import TaskProfile, event_words, profile_for
 
 VERDICTS = ("correct", "wrong", "hallucinated", "na")
 VERDICT_WORDS = {"correct": "correct", "wrong": "wrong", "hallucinated": "hallucinated", "na": "N/A"}

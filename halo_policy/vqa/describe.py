@@ -14,8 +14,9 @@ from typing import Protocol
 
 import numpy as np
 
+from halo_policy.answers import format_box, split_index
 from halo_policy.data.store import DatasetError, EpisodeReader
-from halo_policy.vqa.tasks import TaskProfile, event_words, split_index
+from halo_policy.vqa.tasks import TaskProfile, event_words
 
 MIN_PIXELS = 4  # an object covering fewer pixels than this counts as not visible
 
@@ -147,10 +148,6 @@ def camera_text(camera: str, names: list[str], boxes, visible) -> str:
     camera sees in one frame; `names` are the objects' words, `boxes` (O, 4), `visible` (O,)."""
     seen = [f"{names[o]} {format_box(boxes[o])}" for o in np.flatnonzero(visible)]
     return f"{camera}: {', '.join(seen) if seen else 'none'}"
-
-
-def format_box(box) -> str:
-    return "[" + ", ".join(str(int(v)) for v in box) + "]"
 
 
 class Describer(Protocol):

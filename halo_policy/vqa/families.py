@@ -32,7 +32,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from halo_policy.vqa.describe import EpisodeDescription, format_box
+from halo_policy.answers import BOX_IOU, RELATION_WORDS, format_box
+from halo_policy.vqa.describe import EpisodeDescription
 from halo_policy.vqa.tasks import TaskProfile, event_words
 
 FAMILIES = ("counting", "location", "events", "time_frame", "relation")
@@ -45,10 +46,8 @@ ANSWER_TYPES = {
 EVENT_KINDS = frozenset({"event_count", "events_so_far", "event_by", "event_time", "phase", "phase_length",
                          "elapsed"})
 NA = "N/A"
-BOX_IOU = 0.5  # a predicted box matches when its IoU with the true one is at least this
 RELATION_MARGIN = 3  # pixels between box centres for left/right or above/below to be asked
 NEAREST_MARGIN = 2.0  # pixels by which the nearest object must beat the second nearest
-RELATION_WORDS = ("left", "right", "above", "below")  # the answers of left_right, then above_below
 CAMERA_WORDS = {"agentview": "agent-view", "wrist": "wrist"}
 ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth")
 

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import json
 
-from halo_policy.vqa.describe import EpisodeDescription, format_box
+from halo_policy.answers import format_box
+from halo_policy.vqa.describe import EpisodeDescription
 from halo_policy.vqa.tasks import TaskProfile
 
 GENERATION_SYSTEM = """\

@@ -8,11 +8,9 @@ profile gets :data:`GENERIC`: every object relevant, event names turned into wor
 
 from __future__ import annotations
 
-import functools
-import re
 from dataclasses import dataclass, field
 
-_TRAILING_DIGITS = re.compile(r"^(.*?)(\d+)$")
+from halo_policy.answers import split_index
 
 
 @dataclass(frozen=True)
@@ -74,12 +72,6 @@ class TaskProfile:
         if index is not None and stem + "{i}" in self.events:
             return self.events[stem + "{i}"].format(i=index)
         return event_words(name)
-
-
-@functools.lru_cache(maxsize=4096)
-def split_index(name: str) -> tuple[str, int | None]:
-    m = _TRAILING_DIGITS.match(name)
-    return (m.group(1), int(m.group(2))) if m and m.group(1) else (name, None)
 
 
 def event_words(name: str) -> str:
