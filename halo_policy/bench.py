@@ -26,14 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from halo_policy import presets
 from halo_policy.workers import process_pool
 
-# per preset: demonstrations per task, training minutes per cell, evaluation episodes, cells at a time.
-# quick: 25 cells (5 tasks x 5 policies) in under 3 hours on 2 cores, i.e. ~10 training minutes each
-BENCH_PRESETS = {
-    "quick": {"episodes": 50, "train_minutes": 10.0, "eval_episodes": 50, "jobs": 2},
-    "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 1},
-}
 DEFAULT_POLICIES = ("halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle")
 # Table III: retrieval in place of top-k, and HALO with other options (NAME:key=value)
 ABLATION_POLICIES = ("window", "strided", "hierarchical", "gated")
@@ -66,7 +61,7 @@ class BenchSpec:
         from halo_policy.models.registry import policy_names
         from halo_policy.stages import fill_from_preset, parse_policy
 
-        fill_from_preset(self, BENCH_PRESETS)
+        fill_from_preset(self, presets.BENCH)
         self.out = Path(self.out)
         self.tasks = list(self.tasks) or task_ids()
         for t in self.tasks:

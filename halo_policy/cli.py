@@ -8,8 +8,7 @@ import sys
 from pathlib import Path
 
 from halo_policy import recipe
-
-PRESETS = ("quick", "paper")
+from halo_policy.presets import NAMES as PRESETS
 
 
 def _cmd_envs(args) -> None:

@@ -12,11 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-# per preset: demonstrations per task, training minutes per policy, evaluation episodes
-JOB_PRESETS = {
-    "quick": {"episodes": 10, "train_minutes": 3.0, "eval_episodes": 10},
-    "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50},
-}
+from halo_policy import presets
+
 POLICIES = ("halo", "no_memory")
 
 
@@ -37,7 +34,7 @@ class JobSpec:
     def __post_init__(self):
         from halo_policy.stages import fill_from_preset
 
-        fill_from_preset(self, JOB_PRESETS)
+        fill_from_preset(self, presets.JOB)
         self.out = Path(self.out)
 
 

@@ -11,7 +11,7 @@ Chosen by closed-loop success (docs/experiments/2026-12-every-step-demonstration
 - queries every 4 steps correct the hand twice a stride.
 On ReturnToContainer with tolerant manipulation this recipe gave halo 0.86 [0.74, 0.93] (50 episodes,
 every decision right) against no_memory's 0.30. The quick training preset already trains to the end
-(`train/loop.py`, TRAIN_PRESETS: no early stop).
+(`presets.py`, TRAIN: no early stop).
 """
 
 FRAME_EVERY = 1  # control steps between recorded frames (a divisor of the memory stride, 8)

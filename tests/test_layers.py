@@ -13,7 +13,8 @@ from pathlib import Path
 import halo_policy
 
 PACKAGE = Path(halo_policy.__file__).parent
-BASE = {"suite", "recipe", "workers", "plotting", "answers"}  # constants and small utilities: nothing of ours
+# constants and small utilities: they import nothing of ours
+BASE = {"suite", "recipe", "presets", "workers", "plotting", "answers"}
 BELOW_TRAIN = BASE | {"envs", "data", "vqa", "models", "baselines"}
 
 # what each part may import; the network (models) stands on the base alone: it knows no simulator,

@@ -12,9 +12,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from halo_policy.presets import NAMES as PRESETS
 from halo_policy.suite import removed_task_error
-
-PRESETS = ("quick", "paper")
 @dataclass(frozen=True)
 class TaskSpec:
     env_id: str

@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from halo_policy import presets
 from halo_policy.models.policy import PolicyConfig, square_grid_side
 
 _POLICIES: dict[str, dict] = {}
 
-# model size per preset; `paper` follows the paper's depth (4 local + 2 retrieval layers, 4 heads)
-# quick: no dropout (bernoulli sampling cost ~25% of a CPU step); paper: 0.1
-PRESET_SIZES = {"quick": dict(d_model=128, dropout=0.0), "paper": dict(d_model=256, dropout=0.1)}
 
 
 def register_policy(name: str, **recipe) -> None:
@@ -47,8 +45,7 @@ def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig
     """The resolved config of policy `name` on `preset`; overrides name PolicyConfig fields."""
     if name not in _POLICIES:
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(_POLICIES)}")
-    if preset not in PRESET_SIZES:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESET_SIZES)}")
+    presets.check(preset)
     fields = {f.name for f in dataclasses.fields(PolicyConfig)}
     unknown = set(overrides) - fields
     if unknown:
@@ -56,7 +53,7 @@ def policy_config(name: str, preset: str = "quick", **overrides) -> PolicyConfig
     n_tokens = overrides.get("n_tokens", 0)
     if "keypoints" not in overrides and n_tokens and square_grid_side(n_tokens) is None:
         overrides = overrides | {"keypoints": 0}  # keypoints need a square token grid (a ViT's CLS token breaks it)
-    return PolicyConfig(policy=name, **(PRESET_SIZES[preset] | _POLICIES[name] | overrides))
+    return PolicyConfig(policy=name, **(presets.MODEL[preset] | _POLICIES[name] | overrides))
 
 
 register_policy("halo", attention="topk", use_memory=True)

@@ -24,6 +24,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from halo_policy import presets
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.dataset import (binary_action_dims, load_episodes, make_batch, normalization_stats,
                                        split_episodes)
@@ -73,16 +74,7 @@ class TrainConfig:
 
 
 # quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table.
-# quick uses small batches and trains to the end: on RetrieveObject, batch 16 (900 updates in the
-# budget) never learned the memory decision; at batch 4 the closed loop kept improving long after the
-# validation l1 stopped (best-validation weights of epoch 94: 0.00 success; last, epoch 337: 0.30).
-# It never stops early, whatever --epochs says: on ReturnToContainer a training whose best validation
-# l1 came at epoch 28 stopped at 328 with 0.44 success; the same seed trained to 600 epochs gave 0.90
-TRAIN_PRESETS = {
-    "quick": TrainConfig(batch_size=4, epochs=300, warmup_epochs=10, early_stop_epochs=0,
-                         queries_per_episode=24, max_minutes=20.0),
-    "paper": TrainConfig(),
-}
+TRAIN_PRESETS = {name: TrainConfig(**fields) for name, fields in presets.TRAIN.items()}  # why: presets.py
 
 
 @dataclass
@@ -173,8 +165,7 @@ def train(spec: TrainSpec) -> dict:
     from halo_policy.models.vision import build_backbone
 
     rank, world = setup_distributed()
-    if spec.preset not in TRAIN_PRESETS:
-        raise ValueError(f"unknown preset {spec.preset!r}; choose one of {', '.join(TRAIN_PRESETS)}")
+    presets.check(spec.preset)
     out = Path(spec.out)
     if spec.resume:
         saved = ckpt.read_config(out)
