@@ -56,13 +56,10 @@ def parallel_readouts(policy, batch):
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
-    ("topk", dict(memory_proprio=False, memory_dropout=0.5)),
+    ("topk", dict(memory_proprio=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
-    ("topk", dict(text_tokens=3)),
     ("topk", dict(text_layers=1)),
     ("topk", dict(pixel_keypoints=4, pixel_size=8)),
-    ("topk", dict(entry_deltas=True)),
-    ("topk", dict(entry_deltas=True, memory_proprio=False)),
     ("topk", dict(box_reader=True, box_reader_objects=("cube0", "cube1", "bin"), box_reader_stems=("cube",),
                   box_reader_size=8)),
 ])
@@ -154,46 +151,6 @@ def test_memory_without_proprio_ignores_past_hand_states_but_not_the_current_one
         torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, past))
         now = {**batch, K.QUERY_PROPRIO: batch[K.QUERY_PROPRIO] + 3.0}
         assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, now))
-
-
-@pytest.mark.parametrize("deltas", [True, False])
-def test_entry_deltas_tell_the_frame_of_a_change_from_the_frames_after_it(deltas):
-    """The images change once, at frame 4, and stay: with entry_deltas the entry of frame 4 differs
-    from those after it; without, it equals them (time and hand states are switched off here)."""
-    torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(entry_deltas=deltas, use_time=False, memory_proprio=False)).eval()
-    batch = random_episode_batch()
-    f = batch[K.FEATURES]
-    f[:, :4], f[:, 4:] = f[:, :1].clone(), f[:, 4:5].clone()
-    with torch.no_grad():
-        entries, _ = policy._memory(batch)
-    cams = entries.view(2, f.shape[1], policy.config.entries_per_stride, -1)[0, :, :C]  # (F, C, d)
-    torch.testing.assert_close(cams[5], cams[6])
-    torch.testing.assert_close(cams[1], cams[2])
-    assert torch.allclose(cams[4], cams[5]) != deltas
-
-
-def test_entry_deltas_need_image_entries():
-    with pytest.raises(ValueError, match="entry_deltas needs image memory entries"):
-        tiny_config(entry_deltas=True, memory_input="objects", memory_input_dim=6)
-
-
-def test_memory_dropout_empties_whole_episodes_in_training_only():
-    """memory_dropout: in training each episode's queries see either its whole memory or none; in
-    evaluation always the memory."""
-    torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(memory_dropout=0.5))  # tiny configs have no other dropout
-    batch = random_episode_batch(B=16)
-    blank = {**batch, K.FRAME_VALID: torch.zeros_like(batch[K.FRAME_VALID])}
-    with torch.no_grad():
-        with_memory, without = parallel_readouts(policy.eval(), batch), parallel_readouts(policy, blank)
-        trained = parallel_readouts(policy.train(), batch)
-        torch.testing.assert_close(parallel_readouts(policy.eval(), batch), with_memory)
-    kept = [torch.allclose(trained[b], with_memory[b]) for b in range(16)]
-    dropped = [torch.allclose(trained[b], without[b]) for b in range(16)]
-    assert all(k != d for k, d in zip(kept, dropped)) and 3 <= sum(dropped) <= 13
-    with pytest.raises(ValueError, match="memory_dropout must be in"):
-        tiny_config(memory_dropout=1.0)
 
 
 def test_memory_changes_the_prediction_and_no_memory_ignores_it():
@@ -409,12 +366,21 @@ def test_spatial_keypoints_read_where_a_token_lights_up():
 
 def test_runs_saved_before_the_pooling_options_load_without_them():
     saved = tiny_config().to_dict()
-    for added in ("token_positions", "keypoints", "text_tokens"):
+    for added in ("token_positions", "keypoints"):
         saved.pop(added)
     old = PolicyConfig.from_saved(saved)
-    assert old.token_positions is False and old.keypoints == 0 and old.text_tokens == 1
+    assert old.token_positions is False and old.keypoints == 0
     policy = HaloPolicy(old)
-    assert policy.pool.positions is None and policy.keypoints is None and policy.text.query.shape[1] == 1
+    assert policy.pool.positions is None and policy.keypoints is None
+
+
+def test_runs_saved_with_a_removed_option_load_where_it_was_off_and_are_refused_where_it_was_on():
+    saved = tiny_config().to_dict()
+    off = saved | {"text_tokens": 1, "memory_dropout": 0.0, "entry_deltas": False}  # as older runs saved them
+    assert PolicyConfig.from_saved(off) == PolicyConfig.from_saved(saved)
+    for name, on in (("text_tokens", 4), ("memory_dropout", 0.5), ("entry_deltas", True)):
+        with pytest.raises(ValueError, match=f"trained with {name}, an option removed .*docs/experiments/"):
+            PolicyConfig.from_saved(saved | {name: on})
 
 
 def test_a_run_saved_with_a_field_this_version_lacks_names_it():

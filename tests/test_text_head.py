@@ -107,11 +107,6 @@ def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory(
     assert without <= 0.75, without  # chance is 0.5: the current frames carry nothing
 
 
-def test_the_question_words_reach_the_answer_through_several_text_tokens():
-    # the same memory, two questions wanting opposite answers: right only if the words get through
-    assert train_and_score(True, opposite_question=True, text_tokens=3) >= 0.95
-
-
 @pytest.mark.parametrize("text_layers", [0, 1])
 def test_the_question_word_order_reaches_the_answer(text_layers):
     # "was the burner left of the button?" and "was the button left of the burner?" want opposite

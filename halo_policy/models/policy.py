@@ -86,10 +86,6 @@ class PolicyConfig:
     # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7
     # (docs/experiments/2026-12-hand-localisation-v0.md)
     keypoints: int = 32
-    # tokens the instruction (or a VQA question) is pooled into, each a learned query over its Qwen3
-    # tokens. One is a single weighted mean that must carry a question's kind and its numbers; four
-    # did not help on HeatStove and cost a quarter of the epochs (docs/experiments/2026-12-vqa-text-tokens-v0.md)
-    text_tokens: int = 1
     # self-attention blocks over the question's (or instruction's) tokens before the pooling, so each
     # token is read in its context: on HeatStove (two seeds) it lifted counting, events and time
     # frames by 2-15 points, on RetrieveObject it cost 9 points of counting
@@ -109,18 +105,10 @@ class PolicyConfig:
     # history of hand positions lets a policy extrapolate the demonstrated path instead of looking
     # where the object is (the copycat problem of imitation from history)
     memory_proprio: bool = True
-    # in training, the share of episodes in each batch whose queries see an empty memory, so the
-    # network must also act from the current observation alone (history dropout, against copying
-    # the recent past); the closed loop always sees the memory
-    memory_dropout: float = 0.0
     # a VQA question's named frames ("by frame 13") enter its tokens at the time code of that frame's
     # step, through a learned projection (train/vqa_data.py frame_reference_steps): the question's
     # own digits, pooled, hardly tell 13 from 31, and the memory entries are told apart by time
     frame_refs: bool = True
-    # each camera's memory entry also carries how its image embedding changed since the previous
-    # stride, through a learned projection: a task event (the burner turning red) is a change, and
-    # the entry where it happens is then told apart from the ones after it, which look the same
-    entry_deltas: bool = False
     # a box reader (models/box_reader.py): a conv net on the full frames, fitted on the training
     # episodes' annotated boxes before the policy trains (box_reader_iters steps, each frame shifted
     # by up to box_reader_shift px), then frozen; a projection of each camera's read boxes joins that
@@ -149,7 +137,7 @@ class PolicyConfig:
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
         for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",
-                     "text_tokens", "pixel_size"):
+                     "pixel_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
         if self.text_layers < 0:
@@ -164,13 +152,8 @@ class PolicyConfig:
         if any(not 0 <= i < self.action_dim for i in self.binary_actions):
             raise ValueError(f"PolicyConfig.binary_actions {self.binary_actions} must index the {self.action_dim} "
                              "action dims")
-        if not 0.0 <= self.memory_dropout < 1.0:
-            raise ValueError(f"PolicyConfig.memory_dropout must be in [0, 1), got {self.memory_dropout}")
         if self.memory_input not in ("images", "objects", "text"):
             raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
-        if self.entry_deltas and self.memory_input != "images":
-            raise ValueError(f"PolicyConfig.entry_deltas needs image memory entries, not memory_input="
-                             f"{self.memory_input!r}")
         self.box_reader_objects = tuple(self.box_reader_objects)
         self.box_reader_stems = tuple(self.box_reader_stems)
         if self.box_reader and self.memory_input != "images":
@@ -197,20 +180,36 @@ class PolicyConfig:
 
     @property
     def tokens_per_step(self) -> int:
-        return self.text_tokens + self.num_cameras + 1  # instruction, cameras, readout
+        return 1 + self.num_cameras + 1  # instruction, cameras, readout
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_saved(cls, saved: dict) -> "PolicyConfig":
-        """The config a run saved; fields added since then take the value the run was trained with.
-        Raises a ValueError naming the fields this version does not know (a run saved by another one)."""
+        """The config a run saved; fields added since then take the value the run was trained with,
+        options removed since then are dropped where the run left them off. Raises a ValueError naming
+        the fields this version does not know (a run saved by another one), or a removed option the
+        run was trained with."""
+        saved = dict(saved)
+        for name, (off, record) in REMOVED_OPTIONS.items():
+            if name in saved and saved.pop(name) != off:
+                raise ValueError(f"the run was trained with {name}, an option removed after its study "
+                                 f"({record}) found it did not help; retrain it without the option")
         unknown = sorted(set(saved) - {f.name for f in fields(cls)})
         if unknown:
             raise ValueError(f"the saved policy config has fields this version of halo-policy does not know: "
                              f"{', '.join(unknown)} (saved by another version?)")
-        return cls(**({"token_positions": False, "keypoints": 0, "text_tokens": 1, "frame_refs": False} | saved))
+        return cls(**({"token_positions": False, "keypoints": 0, "frame_refs": False} | saved))
+
+
+# options the experiments record found no help in, and deleted: name -> (the value that left it off,
+# the study). Runs that left them off still load
+REMOVED_OPTIONS = {
+    "text_tokens": (1, "docs/experiments/2026-12-vqa-text-tokens-v0.md"),
+    "memory_dropout": (0.0, "docs/experiments/2026-12-returntocontainer-action-entries-v0.md"),
+    "entry_deltas": (False, "docs/experiments/2026-12-vqa-memorised-not-read-v0.md"),
+}
 
 
 def time_embedding(steps: torch.Tensor, d: int) -> torch.Tensor:
@@ -243,11 +242,10 @@ class AttentionPool(nn.Module):
 
 
 class TextEncoder(nn.Module):
-    """Instruction (or question) token ids (B, L) -> `num_queries` tokens (B, n, d): hashed
-    embeddings, positions, `layers` self-attention blocks (PolicyConfig.text_layers), learned-query
-    pooling."""
+    """Instruction (or question) token ids (B, L) -> one token (B, 1, d): hashed embeddings,
+    positions, `layers` self-attention blocks (PolicyConfig.text_layers), learned-query pooling."""
 
-    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, num_queries: int = 1, layers: int = 0):
+    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, layers: int = 0):
         super().__init__()
         self.buckets = buckets
         self.embed = nn.Embedding(buckets, d)
@@ -256,7 +254,7 @@ class TextEncoder(nn.Module):
         self.pos = nn.Parameter(torch.randn(max_tokens, d))
         self.context = nn.ModuleList(nn.TransformerEncoderLayer(d, n_heads, 4 * d, dropout=0.0, batch_first=True,
                                                                 norm_first=True) for _ in range(layers))
-        self.query = nn.Parameter(torch.randn(1, num_queries, d) * 0.02)
+        self.query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -347,7 +345,7 @@ class HaloPolicy(nn.Module):
             self.box_read_proj = nn.ModuleList(nn.Linear(5 * len(c.box_reader_objects), d) for _ in range(C))
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_tokens, c.text_layers)
+        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_layers)
         self.time_proj = nn.Linear(d, d)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
@@ -375,7 +373,6 @@ class HaloPolicy(nn.Module):
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
         self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size, c.box_relation)
                          if c.box_copy and c.answer_vocab and self.box_reader is not None else None)
-        self.delta_proj = nn.Linear(d, d) if c.entry_deltas else None
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
                                if c.answer_vocab and c.frame_refs else None)
         keep = torch.ones(c.proprio_dim)
@@ -428,11 +425,6 @@ class HaloPolicy(nn.Module):
         memory_proprio=False)."""
         return self._cameras(features, pixels, reads) + self._extra(proprio, steps, with_proprio)[..., None, :]
 
-    def _entry_change(self, cams, previous):
-        """What entry_deltas adds to a frame's camera entries (..., C, d): the projected change of
-        the image embeddings `cams` since `previous` (the same shape; the frame itself at the first)."""
-        return self.delta_proj(cams - previous)
-
     def _cameras(self, features, pixels=None, reads=None):
         """Each camera's image embedding and entry type (..., C, d), without time or proprioception."""
         C = self.config.num_cameras
@@ -462,7 +454,7 @@ class HaloPolicy(nn.Module):
         return self.action_mlp(flat) + self._time(steps) + self.entry_type[-1]
 
     def step_tokens(self, obs_emb, text_emb, steps, oracle=None):
-        """The query step's tokens: instruction (text_emb (..., text_tokens, d)), one per camera,
+        """The query step's tokens: instruction (text_emb (..., 1, d)), one per camera,
         readout -> (..., T, d); the oracle policy's privileged features (..., O) are added to the readout."""
         t = self._time(steps)
         readout = self.readout + t
@@ -492,14 +484,10 @@ class HaloPolicy(nn.Module):
         else:
             cams = self._cameras(feats, batch.get(K.PIXELS), batch.get(K.BOX_READS))  # (B, F, C, d)
             emb = cams + self._extra(proprio, frame_steps, c.memory_proprio)[..., None, :]
-            if self.delta_proj is not None:
-                emb = emb + self._entry_change(cams, torch.cat([cams[:, :1], cams[:, :-1]], dim=1))
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
         valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
-        if self.training and c.memory_dropout:
-            valid = valid & (torch.rand(B, 1, device=valid.device) >= c.memory_dropout)
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
         return emb.flatten(1, 2), entry_valid
 
@@ -539,7 +527,7 @@ class HaloPolicy(nn.Module):
         Action queries and questions share one pass over the memory."""
         c = self.config
         entries, entry_valid = self._memory(batch)
-        text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, text_tokens, d)
+        text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, 1, d)
         q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps,
                                         batch.get(K.QUERY_PIXELS), reads=batch.get(K.QUERY_BOX_READS))  # (B, Q, C, d)
@@ -685,7 +673,6 @@ class HaloPolicy(nn.Module):
         self.state = None
         self._pending_obs = None  # the last query's observation embeddings, written at the next query
         self._pending_key = None  # and whether it was a keyframe (hand_designed)
-        self._last_cams = None  # the last stride query's image embeddings (entry_deltas)
         self._step = 0
 
     @torch.no_grad()
@@ -726,10 +713,7 @@ class HaloPolicy(nn.Module):
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
             self.state = self.backbone.append_entries(self.state, entries, keep)
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
-        pred, obs_emb, cams = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
-        if self.delta_proj is not None:
-            obs_emb = obs_emb + self._entry_change(cams, cams if self._last_cams is None else self._last_cams)
-            self._last_cams = cams
+        pred, obs_emb = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
         if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
             if K.MEMORY_INPUT_NOW not in obs:
                 raise ValueError(f"policy {c.policy!r} needs obs[{K.MEMORY_INPUT_NOW!r}]: its memory input now")
@@ -740,9 +724,9 @@ class HaloPolicy(nn.Module):
         self._step += c.stride
         return pred
 
-    def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d), its
-        image embeddings (B, C, d)) of a query at `steps` on the memory as it stands."""
+    def _query_chunk(self, obs: dict, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d)) of a
+        query at `steps` on the memory as it stands."""
         c = self.config
         cams = self._cameras(obs[K.FEATURES], obs.get(K.PIXELS))  # (B, C, d)
         obs_emb = cams + self._extra(obs[K.PROPRIO], steps)[:, None]
@@ -753,4 +737,4 @@ class HaloPolicy(nn.Module):
             dims = list(c.binary_actions)
             pred[..., dims] = torch.where(pred[..., dims] >= 0, 1.0, -1.0)
         entries = obs_emb if c.memory_proprio else cams + self._extra(obs[K.PROPRIO], steps, False)[:, None]
-        return pred, entries, cams
+        return pred, entries
