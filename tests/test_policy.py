@@ -344,7 +344,7 @@ def test_object_centric_memory_streams_like_the_parallel_pass():
 
 
 def test_spatial_keypoints_read_where_a_token_lights_up():
-    from halo_policy.models.policy import SpatialKeypoints
+    from halo_policy.models.encoders import SpatialKeypoints
 
     torch.manual_seed(0)
     kp = SpatialKeypoints(FEAT, 8, n_tokens=9, num_cameras=1, keypoints=1)
@@ -401,7 +401,7 @@ def test_pixel_keypoints_find_a_bright_square_and_need_the_frames():
     """Each pixel keypoint is a spatial-softmax expectation over the frame: a score map that is a
     colour detector puts it on the coloured square, wherever the square is; without the frames
     the policy says what it lacks."""
-    from halo_policy.models.policy import PixelKeypoints, downsample_frames
+    from halo_policy.models.encoders import PixelKeypoints, downsample_frames
 
     kp = PixelKeypoints(d=4, size=16, num_cameras=1, keypoints=1)
     with torch.no_grad():  # score = 50 * red - 50 * green: a red detector

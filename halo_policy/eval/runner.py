@@ -33,7 +33,7 @@ from halo_policy import recipe
 from halo_policy.envs.base import CAMERAS
 from halo_policy.eval.metrics import summarize
 from halo_policy.models import batch_keys as K
-from halo_policy.models.policy import downsample_frames
+from halo_policy.models.encoders import downsample_frames
 from halo_policy.workers import process_pool
 
 DEFAULT_SEED = 1_000_000

@@ -25,7 +25,8 @@ from __future__ import annotations
 import dataclasses
 
 from halo_policy import presets
-from halo_policy.models.policy import PolicyConfig, square_grid_side
+from halo_policy.models.config import PolicyConfig
+from halo_policy.models.encoders import square_grid_side
 
 _POLICIES: dict[str, dict] = {}
 

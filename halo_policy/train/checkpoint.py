@@ -93,7 +93,8 @@ def load_trainer_state(path: Path) -> dict[str, Any]:
 
 def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | None = None):
     """(policy in eval mode, run config) from a run directory."""
-    from halo_policy.models.policy import HaloPolicy, PolicyConfig
+    from halo_policy.models.config import PolicyConfig
+    from halo_policy.models.policy import HaloPolicy
 
     run = Path(run)
     config = read_config(run)

@@ -62,7 +62,7 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
     `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events);
     `objects` each frame's annotated object positions from the hand (`object_offsets`);
     `pixel_size` > 0 the frames downsampled to that size (the policy's pixel keypoints)."""
-    from halo_policy.models.policy import downsample_frames
+    from halo_policy.models.encoders import downsample_frames
 
     store = DatasetStore(data_dir)
     out = []

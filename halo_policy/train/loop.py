@@ -198,7 +198,7 @@ def train(spec: TrainSpec) -> dict:
     image_size = int(manifest.get("image_size", 64))
     cache = build_cache(spec.data, backbone, progress=spec.progress and rank == 0)
     if spec.resume:
-        from halo_policy.models.policy import PolicyConfig
+        from halo_policy.models.config import PolicyConfig
 
         policy_cfg = PolicyConfig.from_saved(policy_cfg_dict)
     else:
