@@ -1,0 +1,34 @@
+"""`halo` command line: parses arguments, then calls the library. Errors print one line and exit 2.
+
+One module per command group (`data`, `training`, `vqa`, `analysis`, `jobs`), each adding its
+commands to the parser; `common` holds what they share."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from halo_policy.cli import analysis, data, jobs, training, vqa
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="halo", description="HALO: memory tasks, demonstrations, policies")
+    sub = p.add_subparsers(dest="command", required=True)
+    for group in (data, training, vqa, analysis, jobs):  # the order `halo --help` lists them in
+        group.add_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except ValueError as e:  # our clear input errors (DatasetError included): one line, no traceback
+        print(f"halo: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        again = "rerun it with --resume to continue" if args.fn is training.cmd_train and not args.resume else \
+            "rerun the same command to resume"
+        print(f"halo: interrupted; {again}", file=sys.stderr)
+        return 130
+    return 0
