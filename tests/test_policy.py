@@ -438,3 +438,26 @@ def test_switches_given_as_text_are_parsed_or_refused():
     assert tiny_config(**parse_options(["use_velocity=False"], "x")).use_velocity is False
     with pytest.raises(ValueError, match="use_velocity must be true or false, got 'False'"):
         tiny_config(use_velocity="False")
+
+
+@pytest.mark.parametrize("option, needle", [
+    ("k=abc", "PolicyConfig.k must be a whole number, got 'abc'"),
+    ("k=2.5", "PolicyConfig.k must be a whole number, got 2.5"),
+    ("window=null", "PolicyConfig.window must be a whole number, got None"),
+    ("dropout=abc", "PolicyConfig.dropout must be a number, got 'abc'"),
+    ("attention=3", "PolicyConfig.attention must be text, got 3"),
+])
+def test_a_policy_option_of_the_wrong_type_is_one_clear_error(option, needle):
+    from halo_policy.stages import parse_options
+
+    with pytest.raises(ValueError) as error:
+        tiny_config(**parse_options([option], "--policy-option"))
+    assert str(error.value) == needle
+
+
+def test_a_training_option_of_the_wrong_type_is_one_clear_error():
+    from halo_policy.train.loop import TrainConfig
+
+    with pytest.raises(ValueError, match="TrainConfig.batch_size must be a whole number, got 2.5"):
+        TrainConfig(batch_size=2.5)
+    assert TrainConfig(lr=1).lr == 1  # a float field takes a whole number

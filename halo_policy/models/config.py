@@ -3,9 +3,33 @@ checked when it is built, and read back by `PolicyConfig.from_saved` from runs o
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass, fields
 
 from halo_policy.models.attention import attention_names
+
+def check_field_types(config) -> None:
+    """Each field of a config dataclass of the type its default has, or one ValueError naming it: a
+    `--policy-option k=abc` or `window=null` would otherwise fail deep inside, and a switch given as
+    text ("False" is truthy) would silently stay on. Floats take ints; tuples take lists."""
+    name = type(config).__name__
+    for f in fields(config):
+        value, default = getattr(config, f.name), f.default
+        if isinstance(default, bool):
+            ok, kind = isinstance(value, bool), "true or false"
+        elif isinstance(default, int):
+            ok, kind = isinstance(value, numbers.Integral) and not isinstance(value, bool), "a whole number"
+        elif isinstance(default, float):
+            ok, kind = isinstance(value, numbers.Real) and not isinstance(value, bool), "a number"
+        elif isinstance(default, str):
+            ok, kind = isinstance(value, str), "text"
+        elif isinstance(default, tuple):
+            ok, kind = isinstance(value, (tuple, list)), "a list"
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{name}.{f.name} must be {kind}, got {value!r}")
+
 
 # where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
 PROPRIO_VELOCITY = (3, 4, 5)
@@ -109,9 +133,7 @@ class PolicyConfig:
     box_relation: bool = False
 
     def __post_init__(self):
-        for f in fields(self):  # a switch given as text ("False" is truthy) would silently stay on
-            if isinstance(f.default, bool) and not isinstance(getattr(self, f.name), bool):
-                raise ValueError(f"PolicyConfig.{f.name} must be true or false, got {getattr(self, f.name)!r}")
+        check_field_types(self)
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
         for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",

@@ -25,6 +25,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from halo_policy import presets
+from halo_policy.models.config import check_field_types
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.dataset import (binary_action_dims, load_episodes, make_batch, normalization_stats,
                                        split_episodes)
@@ -58,6 +59,7 @@ class TrainConfig:
     object_weight: float = 0.0
 
     def __post_init__(self):
+        check_field_types(self)
         for name in ("lr", "batch_size", "epochs", "queries_per_episode", "vqa_questions"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
