@@ -461,3 +461,23 @@ def test_a_training_option_of_the_wrong_type_is_one_clear_error():
     with pytest.raises(ValueError, match="TrainConfig.batch_size must be a whole number, got 2.5"):
         TrainConfig(batch_size=2.5)
     assert TrainConfig(lr=1).lr == 1  # a float field takes a whole number
+
+
+def test_recurrent_memories_start_as_their_authors_initialise_them():
+    """The LSTM's forget gate starts at bias 1; Mamba's step sizes start log-uniform in [1e-3, 1e-1]
+    (its slowest state keeps 0.90-0.999 of itself per entry, not 0.48)."""
+    import math
+
+    from halo_policy.models.recurrent import LSTMMemory, MambaMemory
+
+    torch.manual_seed(0)
+    d = 64
+    lstm = LSTMMemory(d, 4).lstm
+    forget = lstm.bias_ih_l0[d:2 * d] + lstm.bias_hh_l0[d:2 * d]
+    torch.testing.assert_close(forget, torch.ones(d))
+    mamba = MambaMemory(d, 4)
+    assert mamba.dt_rank == math.ceil(d / 16)
+    dt = torch.nn.functional.softplus(mamba.dt_proj.bias)  # the step size of an input whose projection is 0
+    assert 1e-3 * 0.999 <= float(dt.min()) and float(dt.max()) <= 1e-1 * 1.001
+    slowest = torch.exp(-dt[:, None] * mamba.A_log.exp()).max()
+    assert 0.90 <= float(slowest) < 1.0

@@ -15,6 +15,8 @@ entries, so they agree like every attention variant (tests/test_policy.py).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -42,6 +44,11 @@ class LSTMMemory(_ScanMemory):
     def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
         super().__init__(d_model, n_heads, k, dropout)
         self.lstm = nn.LSTM(d_model, d_model, batch_first=True)
+        # the forget gate starts open (bias 1, Jozefowicz et al. 2015), not at 0.5: a memory that halves
+        # every entry forgets a stride back in a few entries. PyTorch orders the gates (i, f, g, o)
+        with torch.no_grad():
+            self.lstm.bias_ih_l0[d_model:2 * d_model].fill_(1.0)
+            self.lstm.bias_hh_l0[d_model:2 * d_model].zero_()
 
     def scan(self, x):
         return self.lstm(x)[0]
@@ -55,8 +62,17 @@ class MambaMemory(_ScanMemory):
         inner = 2 * d_model
         self.in_proj = nn.Linear(d_model, 2 * inner)
         self.conv = nn.Conv1d(inner, inner, conv, groups=inner, padding=conv - 1)
-        self.x_proj = nn.Linear(inner, 1 + 2 * state)  # step size (shared rank 1), B, C
-        self.dt_proj = nn.Linear(1, inner)
+        # Mamba's initialisation (Gu and Dao 2023, the reference code): step sizes through a rank
+        # ceil(d/16) projection whose bias puts softplus(dt) log-uniform in [1e-3, 1e-1], so the
+        # slowest states keep 0.90-0.999 of themselves per entry; A from S4D-real (-1 ... -state)
+        self.dt_rank = math.ceil(d_model / 16)
+        self.x_proj = nn.Linear(inner, self.dt_rank + 2 * state)  # step size, B, C
+        self.dt_proj = nn.Linear(self.dt_rank, inner)
+        with torch.no_grad():
+            bound = self.dt_rank ** -0.5
+            self.dt_proj.weight.uniform_(-bound, bound)
+            dt = torch.exp(torch.rand(inner) * (math.log(1e-1) - math.log(1e-3)) + math.log(1e-3))
+            self.dt_proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))  # the inverse of softplus
         self.A_log = nn.Parameter(torch.log(torch.arange(1, state + 1, dtype=torch.float32)).repeat(inner, 1))
         self.D = nn.Parameter(torch.ones(inner))
         self.out_proj = nn.Linear(inner, d_model)
@@ -66,7 +82,7 @@ class MambaMemory(_ScanMemory):
         B, N, _ = x.shape
         u, z = self.in_proj(x).chunk(2, dim=-1)  # (B, N, E) each
         u = F.silu(self.conv(u.transpose(1, 2))[..., :N].transpose(1, 2))  # causal: drop the right padding
-        dt, Bs, Cs = self.x_proj(u).split([1, self.state, self.state], dim=-1)
+        dt, Bs, Cs = self.x_proj(u).split([self.dt_rank, self.state, self.state], dim=-1)
         dt = F.softplus(self.dt_proj(dt))  # (B, N, E)
         A = -self.A_log.exp()  # (E, S)
         h = x.new_zeros(B, u.shape[-1], self.state)
