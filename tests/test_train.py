@@ -132,6 +132,17 @@ def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_pa
     assert saved["max_minutes"] == 30.0 and saved["lr"] == TRAIN_PRESETS["quick"].lr  # the rest as it was
 
 
+def test_a_dataset_without_its_manifest_is_refused_before_training(data, tmp_path):
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(data, bare)
+    (bare / "dataset.json").unlink()
+    with pytest.raises(ValueError, match="has no dataset.json naming its task"):
+        run(bare, tmp_path / "run", epochs=1)
+    assert not (tmp_path / "run" / ckpt.CONFIG).exists()
+
+
 def test_existing_run_is_not_overwritten(data, tmp_path):
     run(data, tmp_path / "run", epochs=1)
     with pytest.raises(ValueError, match="--resume"):

@@ -197,6 +197,9 @@ def train(spec: TrainSpec) -> dict:
     from halo_policy.data.store import DatasetStore
 
     manifest = DatasetStore(spec.data).read_manifest()
+    if not manifest.get("task"):  # the run would record no task: it could not be evaluated
+        raise ValueError(f"{spec.data} has no dataset.json naming its task (one `halo collect` or `halo data "
+                         "import` writes); a run trained on it could not be evaluated")
     image_size = int(manifest.get("image_size", 64))
     cache = build_cache(spec.data, backbone, progress=spec.progress and rank == 0)
     if spec.resume:
