@@ -27,9 +27,26 @@ def _die_with_parent(parent: int, initializer, initargs) -> None:
         initializer(*initargs)
 
 
+class _Pool(cf.ProcessPoolExecutor):
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            return super().__exit__(exc_type, exc, tb)
+        # Ctrl-C or an error in the parent: drop the queued jobs and stop the running ones, rather
+        # than wait for every job (a collection went on for 26 s after Ctrl-C). Episode and checkpoint
+        # writes are atomic, so a stopped job leaves at most a temporary file that the rerun removes
+        workers = list((self._processes or {}).values())
+        self.shutdown(wait=False, cancel_futures=True)
+        for p in workers:
+            p.terminate()
+        for p in workers:
+            p.join(timeout=5)
+        return False
+
+
 def process_pool(workers: int, start: str = "spawn", initializer=None, initargs: tuple = ()) -> cf.ProcessPoolExecutor:
     """A ProcessPoolExecutor of `workers` processes (`start`: the multiprocessing start method;
     spawn wherever a worker renders, since an EGL context must not be forked) that die with this
-    process. Create it from the main thread: the signal follows the thread that started a worker."""
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context(start), initializer=_die_with_parent,
-                                  initargs=(os.getpid(), initializer, initargs))
+    process, and stop at once when the `with` block that holds it ends in an exception (Ctrl-C).
+    Create it from the main thread: the signal follows the thread that started a worker."""
+    return _Pool(workers, mp_context=mp.get_context(start), initializer=_die_with_parent,
+                 initargs=(os.getpid(), initializer, initargs))

@@ -53,3 +53,24 @@ def test_pool_runs_the_initializer_and_jobs(tmp_path):
     with process_pool(2, initializer=os.chdir, initargs=(str(tmp_path),)) as pool:
         assert {pool.submit(os.getcwd).result() for _ in range(3)} == {str(tmp_path)}
         assert list(pool.map(abs, [-1, 2, -3])) == [1, 2, 3]
+
+
+def _sleep_then_mark(directory: str, i: int) -> int:
+    time.sleep(0.5)
+    open(os.path.join(directory, f"job{i}"), "w").close()
+    return i
+
+
+def test_an_interrupt_in_the_parent_drops_the_queued_jobs_and_stops_the_running_ones(tmp_path):
+    """Ctrl-C during `halo collect --workers 2` once let the pool finish every queued episode."""
+    import concurrent.futures as cf
+
+    with pytest.raises(KeyboardInterrupt):
+        with process_pool(2, start="fork") as pool:
+            futures = [pool.submit(_sleep_then_mark, str(tmp_path), i) for i in range(20)]
+            next(cf.as_completed(futures))
+            raise KeyboardInterrupt
+    time.sleep(1.5)  # what a surviving worker would have written by now
+    done = len(list(tmp_path.iterdir()))
+    assert 1 <= done <= 4, f"{done} of 20 jobs ran after the interrupt"
+    assert all(f.cancelled() or f.done() for f in futures)
