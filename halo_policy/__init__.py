@@ -6,8 +6,3 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
-
-# `gym.make("RetrieveObject-v1")` works after `import halo_policy`; the simulator loads with the first env
-from halo_policy.suite import register_with_gymnasium  # noqa: E402
-
-register_with_gymnasium()

@@ -4,25 +4,10 @@ Kept apart from `envs` (which imports MuJoCo and Gymnasium) so that reading a da
 refuse one made with a removed task without importing the simulator.
 """
 
-# the tasks of suite v1, named here so that `import halo_policy` can register them with Gymnasium
-# without importing the simulator (tests/test_envs.py checks this list against the registry)
-TASK_IDS = tuple(f"{name}-v1" for name in
-                 ("RetrieveObject", "ReturnToContainer", "StoreNObjects", "HeatStove", "CollabStore"))
-
 # task suite v0's ids, removed with v1 (docs/tasks.md, "Task suite v1"): v1 asks the same memory
 # questions with tolerant manipulation, so v0 data, caches and runs are not comparable and are refused
 REMOVED_TASKS = {f"{name}-v0": f"{name}-v1" for name in
                  ("RetrieveObject", "ReturnToContainer", "StoreNObjects", "HeatStove", "CollabStore")}
-
-
-def register_with_gymnasium(env_ids=TASK_IDS) -> None:
-    """Register the ids with Gymnasium by name; `gym.make` imports the simulator (envs.registry)."""
-    import gymnasium as gym
-
-    for env_id in env_ids:
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="halo_policy.envs.registry:make_env", kwargs={"env_id": env_id},
-                         disable_env_checker=True)
 
 
 def removed_task_error(env_id: str, what: str = "task") -> str | None:

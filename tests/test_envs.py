@@ -19,22 +19,8 @@ SEED0 = 1000  # disjoint from the seeds other tests use
 
 
 def test_all_five_tasks_registered():
-    from halo_policy.suite import TASK_IDS
-
     assert sorted(TASKS) == sorted(
         ["RetrieveObject-v1", "ReturnToContainer-v1", "StoreNObjects-v1", "HeatStove-v1", "CollabStore-v1"])
-    assert sorted(TASK_IDS) == sorted(TASKS)  # the names `import halo_policy` registers with Gymnasium
-
-
-def test_gym_make_works_after_import_halo_policy_alone_and_loads_no_simulator_before():
-    import subprocess
-    import sys
-
-    code = ("import sys, gymnasium as gym, halo_policy; assert 'mujoco' not in sys.modules; "
-            "env = gym.make('HeatStove-v1'); obs, _ = env.reset(seed=0); print(sorted(obs))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "['agentview', 'proprio', 'wrist']"
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,6 @@ BELOW_TRAIN = BASE | {"envs", "data", "vqa", "models", "baselines"}
 # no dataset and no question generator
 ALLOWED: dict[str, set[str]] = {
     **{name: set() for name in BASE},
-    "__init__": BASE,  # `import halo_policy` registers the tasks' names with Gymnasium (suite.py), nothing more
     "envs": BASE,
     "data": BASE | {"envs"},
     "vqa": BASE | {"envs", "data"},
@@ -77,7 +76,7 @@ def _arrows():
 
 
 def test_every_part_is_placed_on_a_floor():
-    parts = {_part(p) for p in PACKAGE.rglob("*.py")}
+    parts = {_part(p) for p in PACKAGE.rglob("*.py")} - {"__init__"}
     assert parts <= set(ALLOWED), f"place {sorted(parts - set(ALLOWED))} in ALLOWED"
 
 

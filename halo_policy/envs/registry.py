@@ -10,7 +10,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from halo_policy import suite
+import gymnasium as gym
+
 from halo_policy.presets import NAMES as PRESETS
 from halo_policy.suite import removed_task_error
 @dataclass(frozen=True)
@@ -96,5 +97,7 @@ def make_env(env_id: str, preset: str = "quick", image_size: int = 64, render_ev
 
 
 def register_with_gymnasium() -> None:
-    """Every registered task, those added with `register_task` beyond the suite's included."""
-    suite.register_with_gymnasium(tuple(_TASKS))
+    for env_id in _TASKS:
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="halo_policy.envs.registry:make_env",
+                         kwargs={"env_id": env_id}, disable_env_checker=True)
