@@ -23,6 +23,19 @@ def test_all_five_tasks_registered():
         ["RetrieveObject-v1", "ReturnToContainer-v1", "StoreNObjects-v1", "HeatStove-v1", "CollabStore-v1"])
 
 
+def test_gym_make_with_the_module_prefix_needs_no_import_first():
+    """Gymnasium's `module:id` form imports the module that registers the id: in a fresh process,
+    `gym.make("halo_policy.envs:HeatStove-v1")` works with no `import halo_policy.envs` before it."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; env = gym.make('halo_policy.envs:HeatStove-v1'); "
+            "obs, _ = env.reset(seed=0); print(sorted(obs))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['agentview', 'proprio', 'wrist']"
+
+
 @pytest.fixture(scope="module")
 def episodes():
     """Two recorded expert episodes per task on the same seed, shared by the checks below."""
