@@ -1,6 +1,6 @@
-"""How answers are written, shared by the question generator (`vqa/`) and the policy's text head
-(`models/`), so that neither imports the other: boxes as text, the relation words, when a box
-matches, and the index at the end of an object's name ("cover1" is cover 1)."""
+"""How answers are written, for the question generator and its judges (`vqa/`): boxes as text, the
+relation words, when a box matches, and the index at the end of an object's name ("cover1" is
+cover 1). The text head writes answers as ordinary tokens and needs none of it."""
 
 from __future__ import annotations
 

@@ -273,7 +273,7 @@ def test_pixel_reader_learns_a_square_that_moves_and_not_one_it_cannot_see():
 def test_shifted_images_keep_their_box_on_the_object():
     import torch
 
-    from halo_policy.models.box_reader import shift_batch
+    from halo_policy.analysis.probe import shift_batch
 
     x = torch.zeros(32, 3, 24, 24)
     x[:, :, 8:12, 10:16] = 1.0  # the object: rows 8-11, columns 10-15

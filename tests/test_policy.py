@@ -58,39 +58,20 @@ def parallel_readouts(policy, batch):
     ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
     ("topk", dict(memory_proprio=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
-    ("topk", dict(text_layers=1)),
-    ("topk", dict(pixel_keypoints=4, pixel_size=8)),
-    ("topk", dict(box_reader=True, box_reader_objects=("cube0", "cube1", "bin"), box_reader_stems=("cube",),
-                  box_reader_size=8)),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
     policy = HaloPolicy(tiny_config(attention=attention, **options)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
-    s_ = policy.config.frame_pixels(8)
-    if s_:
-        B, F_ = batch[K.PROPRIO].shape[:2]
-        batch[K.PIXELS] = batch[K.QUERY_PIXELS] = torch.randint(0, 256, (B, F_, C, s_, s_, 3), dtype=torch.uint8)
     with torch.no_grad():
         parallel = parallel_readouts(policy, batch)  # (B, F, H, A)
-    if policy.box_reader is not None:  # training reads each frame once up front: the same chunks
-        with pytest.raises(ValueError, match="box reader and needs the frames"):
-            policy({k: v for k, v in batch.items() if k not in (K.PIXELS, K.QUERY_PIXELS)})
-        with torch.no_grad():
-            reads = torch.stack([policy.box_reader(batch[K.PIXELS][..., i, :, :, :], i) for i in range(C)], dim=-2)
-        read_once = {k: v for k, v in batch.items() if k not in (K.PIXELS, K.QUERY_PIXELS)}
-        with torch.no_grad():
-            torch.testing.assert_close(parallel_readouts(policy, read_once | {K.BOX_READS: reads, K.QUERY_BOX_READS: reads}),
-                                       parallel)
     b = 0  # stream the first episode step by step
     policy.reset()
     for s in range(batch[K.PROPRIO].shape[1]):
         obs = {K.FEATURES: batch[K.FEATURES][b:b + 1, s], K.PROPRIO: batch[K.PROPRIO][b:b + 1, s],
                K.TEXT: batch[K.TEXT][b:b + 1], K.TEXT_MASK: batch[K.TEXT_MASK][b:b + 1],
                K.ACTIONS_SINCE: batch[K.STRIDE_ACTIONS][b:b + 1, s - 1] if s else None}
-        if K.PIXELS in batch:
-            obs[K.PIXELS] = batch[K.PIXELS][b:b + 1, s]
         chunk = policy.predict_action_chunk(obs)
         torch.testing.assert_close(chunk[0], parallel[b, s], atol=2e-5, rtol=1e-4)
     assert policy.state.num_entries == (batch[K.PROPRIO].shape[1] - 1) * policy.config.entries_per_stride
@@ -375,12 +356,22 @@ def test_runs_saved_before_the_pooling_options_load_without_them():
 
 
 def test_runs_saved_with_a_removed_option_load_where_it_was_off_and_are_refused_where_it_was_on():
+    from halo_policy.models.config import REMOVED_OPTIONS
+
     saved = tiny_config().to_dict()
-    off = saved | {"text_tokens": 1, "memory_dropout": 0.0, "entry_deltas": False}  # as older runs saved them
+    # as older runs saved them (JSON: tuples as lists); a setting of a switched-off option is any value
+    off = saved | {"text_tokens": 1, "memory_dropout": 0.0, "entry_deltas": False, "text_layers": 0,
+                   "object_dim": 0, "pixel_keypoints": 0, "pixel_size": 32, "box_reader": False,
+                   "box_reader_iters": 1500, "box_reader_shift": 8, "box_reader_size": 0,
+                   "box_reader_objects": [], "box_reader_stems": [], "box_copy": False, "box_relation": False}
+    assert set(off) - set(saved) == set(REMOVED_OPTIONS)
     assert PolicyConfig.from_saved(off) == PolicyConfig.from_saved(saved)
-    for name, on in (("text_tokens", 4), ("memory_dropout", 0.5), ("entry_deltas", True)):
+    assert PolicyConfig.from_saved(off | {"pixel_size": 16, "box_reader_objects": ["cube0"]}) == PolicyConfig.from_saved(saved)
+    for name, on in (("text_tokens", 4), ("memory_dropout", 0.5), ("entry_deltas", True), ("text_layers", 1),
+                     ("object_dim", 9), ("pixel_keypoints", 4), ("box_reader", True), ("box_copy", True),
+                     ("box_relation", True)):
         with pytest.raises(ValueError, match=f"trained with {name}, an option removed .*docs/experiments/"):
-            PolicyConfig.from_saved(saved | {name: on})
+            PolicyConfig.from_saved(off | {name: on})
 
 
 def test_a_run_saved_with_a_field_this_version_lacks_names_it():
@@ -395,37 +386,6 @@ def test_keypoints_default_on_square_grids_and_off_elsewhere():
     assert policy_config("halo", feature_dim=FEAT, n_tokens=197).keypoints == 0  # a ViT's grid plus CLS
     with pytest.raises(ValueError, match="keypoints=0"):
         HaloPolicy(tiny_config(n_tokens=6, keypoints=4))
-
-
-def test_pixel_keypoints_find_a_bright_square_and_need_the_frames():
-    """Each pixel keypoint is a spatial-softmax expectation over the frame: a score map that is a
-    colour detector puts it on the coloured square, wherever the square is; without the frames
-    the policy says what it lacks."""
-    from halo_policy.models.encoders import PixelKeypoints, downsample_frames
-
-    kp = PixelKeypoints(d=4, size=16, num_cameras=1, keypoints=1)
-    with torch.no_grad():  # score = 50 * red - 50 * green: a red detector
-        conv1, conv2 = kp.score[0][0], kp.score[0][2]
-        conv1.weight.zero_(), conv1.bias.zero_(), conv2.weight.zero_(), conv2.bias.zero_()
-        conv1.weight[0, 0, 1, 1], conv1.weight[0, 1, 1, 1] = 50.0, -50.0
-        conv2.weight[0, 0] = 1.0
-        kp.out[0].weight.copy_(torch.cat([torch.eye(2), torch.zeros(2, 2)]))
-        kp.out[0].bias.zero_()
-    for row, col in ((2, 3), (11, 9)):
-        frame = torch.zeros(1, 16, 16, 3, dtype=torch.uint8)
-        frame[..., 1] = 128
-        frame[0, row:row + 2, col:col + 2] = torch.tensor([255, 0, 0], dtype=torch.uint8)
-        x, y = kp(frame, 0)[0, :2].tolist()
-        centre = torch.linspace(-1, 1, 16)
-        assert abs(x - float(centre[col:col + 2].mean())) < 0.02 and abs(y - float(centre[row:row + 2].mean())) < 0.02
-    frames = torch.randint(0, 256, (3, 64, 64, 3), dtype=torch.uint8).numpy()
-    small = downsample_frames(frames, 32)
-    assert small.shape == (3, 32, 32, 3) and abs(int(small[0, 0, 0, 0]) - frames[0, :2, :2, 0].mean()) <= 0.5
-    with pytest.raises(ValueError, match="pixel_size=24"):
-        downsample_frames(frames, 24)
-    policy = HaloPolicy(tiny_config(pixel_keypoints=2, pixel_size=8)).eval()
-    with pytest.raises(ValueError, match="pixel keypoints and needs the frames"):
-        policy(random_episode_batch())
 
 
 def test_switches_given_as_text_are_parsed_or_refused():

@@ -107,12 +107,11 @@ def test_memory_only_answer_is_learned_through_retrieval_and_not_without_memory(
     assert without <= 0.75, without  # chance is 0.5: the current frames carry nothing
 
 
-@pytest.mark.parametrize("text_layers", [0, 1])
-def test_the_question_word_order_reaches_the_answer(text_layers):
+def test_the_question_word_order_reaches_the_answer():
     # "was the burner left of the button?" and "was the button left of the burner?" want opposite
     # answers in the same words: only the token positions tell them apart (the positions once
     # started 50 times smaller than the token embeddings, and this stayed at 0.5 after 500 steps)
-    assert train_and_score(True, steps=300, opposite_question="swapped", text_layers=text_layers) >= 0.95
+    assert train_and_score(True, steps=300, opposite_question="swapped") >= 0.95
 
 
 def test_a_question_finds_the_frame_it_names_through_its_frame_reference():

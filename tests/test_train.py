@@ -132,6 +132,26 @@ def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_pa
     assert saved["max_minutes"] == 30.0 and saved["lr"] == TRAIN_PRESETS["quick"].lr  # the rest as it was
 
 
+def test_a_run_saved_with_removed_options_off_resumes_and_one_trained_with_them_is_refused(data, tmp_path):
+    """A run saved before the object loss, pixel keypoints, box reader and text layers were removed
+    carries their fields: left off, it resumes and loads; trained with one, it is refused naming it."""
+    run(data, tmp_path / "run", epochs=1)
+    config = tmp_path / "run" / ckpt.CONFIG
+    saved = json.loads(config.read_text())
+    saved["train"] |= {"epochs": 2, "object_weight": 0.0}
+    saved["policy"] |= {"text_layers": 0, "object_dim": 0, "pixel_keypoints": 0, "pixel_size": 32,
+                        "box_reader": False, "box_reader_iters": 1500, "box_reader_objects": [],
+                        "box_copy": False, "box_relation": False}
+    config.write_text(json.dumps(saved))
+    assert run(data, tmp_path / "run", epochs=2, resume=True)["epochs"] == 2
+    ckpt.load_policy(tmp_path / "run")
+    saved = json.loads(config.read_text()) | {"train": saved["train"] | {"epochs": 3}}
+    for section, name, on in (("train", "object_weight", 1.0), ("policy", "box_reader", True)):
+        config.write_text(json.dumps(saved | {section: saved[section] | {name: on}}))
+        with pytest.raises(ValueError, match=f"trained with {name}, an option removed .*docs/experiments/"):
+            run(data, tmp_path / "run", epochs=3, resume=True)
+
+
 def test_a_dataset_without_its_manifest_is_refused_before_training(data, tmp_path):
     import shutil
 
@@ -227,73 +247,6 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
             evaluate_vqa(out, data_dir=tmp_path, progress=False, split="train")
 
 
-def test_box_reader_is_fitted_once_frozen_and_reads_in_closed_loop(data, questions, tmp_path):
-    """`box_reader=true`: the run takes its slots from the annotations, fits the reader before the
-    policy trains (its losses in the config), keeps it fixed through the policy's epochs and a
-    resume, and answers questions and acts in closed loop from the frames alone. With box_copy (and
-    box_relation) the answers' boxes are copy tokens, and the answers given are text all the same."""
-    import dataclasses
-
-    import torch
-
-    from halo_policy.eval.runner import evaluate
-    from halo_policy.eval.vqa import evaluate_vqa
-    from halo_policy.models.text_head import COPY, COPY_INDEX
-
-    out = tmp_path / "run"
-    options = TINY | {"box_reader": True, "box_reader_iters": 20, "box_reader_shift": 2, "box_copy": True,
-                      "box_relation": True}
-    spec = TrainSpec(data=data, out=out, progress=False, vqa=questions, policy_overrides=options,
-                     train_overrides=FAST | {"epochs": 2, "vqa_questions": 4, "max_minutes": 1e-6})
-    result = train(spec)  # stopped by its time budget after one epoch; the resume trains the second
-    assert result["stop"] == "time_budget"
-    config = json.loads((out / ckpt.CONFIG).read_text())
-    assert {"target", "cover0", "cover1"} <= set(config["policy"]["box_reader_objects"])
-    assert config["policy"]["box_reader_size"] == 64 and config["box_reader"]["fit"]["edges_l1"] > 0
-    assert set(result["box_reader"]["val"]) == {"agentview", "wrist"}
-    reader = {k: v for k, v in load_file(out / ckpt.LAST).items() if k.startswith("box_reader.")}
-    assert reader and any(k.startswith("box_read_proj.") for k in load_file(out / ckpt.LAST))
-    assert train(dataclasses.replace(spec, resume=True, train_overrides={"max_minutes": 30.0}))["epochs"] == 2
-    after = load_file(out / ckpt.LAST)
-    assert all(torch.equal(after[k], v) for k, v in reader.items())  # frozen, and not fitted again
-    policy, _ = ckpt.load_policy(out)
-    assert policy.box_copy is not None and int(policy.answer_ids[COPY_INDEX]) == COPY
-    answers = evaluate_vqa(out, progress=False)["answers"]
-    assert answers and all(isinstance(a["predicted"], str) for a in answers)
-    rolled = evaluate(out, episodes=1, progress=False, max_steps=40)["episodes"]
-    assert len(rolled) == 1 and not rolled[0]["failed"]
-
-
-def test_relation_pairs_carry_the_true_boxes_of_the_two_objects_they_compare(data, questions):
-    """box_relation's pointer targets: a left/right (above/below) pair's two boxes in its own camera,
-    in the order its question names the objects, put the first on the side its answer says; in each
-    camera an object has a box where that camera saw it; other pairs have none."""
-    from halo_policy.train.box_reading import episode_descriptions
-    from halo_policy.train.vqa_data import relation_boxes
-    from halo_policy.vqa.io import load_vqa
-
-    records = load_vqa(questions, data, kept_only=False).records
-    indices = sorted({r.episode for r in records})
-    descs = dict(zip(indices, episode_descriptions(data, indices)))
-    checked = 0
-    for r in records:
-        boxes = relation_boxes(r, descs[r.episode])
-        kind = (r.spec or {}).get("kind")
-        if kind not in ("left_right", "above_below") or r.answer == "N/A":
-            assert boxes is None
-            continue
-        d = descs[r.episode]
-        per_camera = dict(zip([(n, cam) for n in r.spec["objects"] for cam in d.cameras], boxes))
-        for (n, cam), box in per_camera.items():
-            assert (box != [0, 0, 0, 0]) == d.is_visible(r.spec["frame"], cam, n), (r.question, cam, box)
-        first, second = ([(x0 + x1) / 2, (y0 + y1) / 2] for x0, y0, x1, y1 in
-                         (per_camera[n, r.spec["camera"]] for n in r.spec["objects"]))
-        axis, before = (0, "left") if kind == "left_right" else (1, "above")
-        assert (first[axis] < second[axis]) == (r.answer == before), (r.question, r.answer, boxes)
-        checked += 1
-    assert checked >= 5
-
-
 def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
     import shutil
 
@@ -303,80 +256,6 @@ def test_question_file_of_another_dataset_is_refused(data, questions, tmp_path):
     with pytest.raises(ValueError, match="another dataset"):
         train(TrainSpec(data=other, out=tmp_path / "run", progress=False, vqa=questions, policy_overrides=TINY,
                         train_overrides=FAST | {"epochs": 1}))
-
-
-def test_object_loss_targets_and_training(data, tmp_path):
-    """The auxiliary object loss: targets are the annotated objects' positions from the hand, the
-    run records the head's size, and the loss is what it says (zero for perfect predictions)."""
-    import numpy as np
-    import torch
-
-    from halo_policy.data.feature_cache import build_cache
-    from halo_policy.data.store import DatasetStore
-    from halo_policy.models import batch_keys as K
-    from halo_policy.models.vision import build_backbone
-    from halo_policy.train.dataset import OBJECT_SCALE, load_episodes, make_batch
-
-    episodes = load_episodes(data, build_cache(data, build_backbone("efficientnet_lite0"), progress=False), 8, 48,
-                             objects=True)
-    e = episodes[0]
-    with DatasetStore(data).open_episode(e.index) as ep:
-        positions, proprio, names = ep.read("object_positions"), ep.read("proprio"), list(ep.object_names)
-    f = 3
-    step = int(e.frame_steps[f])
-    expect = (positions[step] - proprio[step, :3]) / OBJECT_SCALE
-    assert np.allclose(e.objects[f].reshape(len(names), 3), expect, atol=1e-6)
-    batch = make_batch(episodes[:2], np.random.default_rng(0), 8, 8, 4)
-    assert batch[K.QUERY_OBJECTS].shape == (2, 4, 3 * len(names))
-
-    train(TrainSpec(data=data, out=tmp_path / "run", progress=False,
-                    train_overrides=FAST | {"epochs": 1, "object_weight": 1.0}, policy_overrides=TINY))
-    policy, config = ckpt.load_policy(tmp_path / "run")
-    assert json.loads((tmp_path / "run" / ckpt.CONFIG).read_text())["policy"]["object_dim"] == 3 * len(names)
-    with torch.no_grad():
-        _, metrics = policy(batch, object_weight=1.0)
-        assert metrics["object_loss"] > 0
-        policy.object_head[-1].weight.zero_()  # a head that predicts the targets exactly: zero loss
-        policy.object_head[-1].bias.zero_()
-        zero = {**batch, K.QUERY_OBJECTS: torch.zeros_like(batch[K.QUERY_OBJECTS])}
-        assert policy(zero, object_weight=1.0)[1]["object_loss"] == 0.0
-        assert float(policy(batch, object_weight=1.0)[0]) > float(policy(batch)[0])
-
-
-def test_object_loss_without_annotations_is_refused():
-    import numpy as np
-
-    from halo_policy.train.dataset import object_offsets
-
-    with pytest.raises(ValueError, match=r"imported\.h5.*no object annotations.*--object-weight 0"):
-        object_offsets("imported.h5", np.zeros((10, 0, 3), np.float32), np.zeros((10, 8), np.float32), np.arange(10))
-
-
-def test_pixel_keypoints_train_and_run_in_closed_loop(data, tmp_path):
-    """A policy with pixel keypoints trains on the dataset's own frames (downsampled, augmented per
-    episode) and runs in closed loop on the env's."""
-    import numpy as np
-    import torch
-
-    from halo_policy.data.feature_cache import build_cache
-    from halo_policy.eval.runner import evaluate
-    from halo_policy.models import batch_keys as K
-    from halo_policy.models.vision import build_backbone
-    from halo_policy.train.dataset import load_episodes, make_batch
-
-    train(TrainSpec(data=data, out=tmp_path / "run", progress=False, train_overrides=FAST | {"epochs": 1},
-                    policy_overrides=TINY | {"pixel_keypoints": 2, "pixel_size": 16}))
-    policy, config = ckpt.load_policy(tmp_path / "run")
-    assert config["policy"]["pixel_keypoints"] == 2 and policy.pixel_keypoints is not None
-    result = evaluate(tmp_path / "run", episodes=1, progress=False, max_steps=16)
-    assert result["num_episodes"] == 1 and result["episodes"][0]["steps"] == 16
-
-    eps = load_episodes(data, build_cache(data, build_backbone("efficientnet_lite0"), progress=False), 8, 48,
-                        pixel_size=16)
-    plain = make_batch(eps[:2], np.random.default_rng(0), 8, 8, 4)
-    assert plain[K.PIXELS].shape[2:] == (2, 16, 16, 3) and plain[K.QUERY_PIXELS].dtype == torch.uint8
-    shaken = make_batch(eps[:2], np.random.default_rng(0), 8, 8, 4, augment=True)
-    assert not torch.equal(plain[K.PIXELS], shaken[K.PIXELS])  # a brightness and contrast per episode
 
 
 def test_a_run_trained_on_a_removed_v0_task_is_refused_naming_the_v1_id(tmp_path):

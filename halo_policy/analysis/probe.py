@@ -46,8 +46,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from halo_policy.models.box_reader import shift_batch, with_coordinates
-
 KIND = "halo.probe"
 MAX_CLASSES = 10
 EVENTS = "events_so_far"
@@ -174,12 +172,35 @@ def ridge_boxes(x: list[np.ndarray], y: list[np.ndarray], folds: int = 5, seed: 
             "mean_box_mae_px": round(base[1], 2), "box_wh_px": [round(float(v), 1) for v in size.mean(0)]}
 
 
+def with_coordinates(x: torch.Tensor) -> torch.Tensor:
+    """uint8 or float images (M, 3, H, W) in [0, 255] -> (M, 5, H, W): centred colours and each pixel's
+    (x, y) in [-1, 1]; a box is a position, and convs alone do not know where they are."""
+    M, _, H, W = x.shape
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
+                            indexing="ij")
+    return torch.cat([x.float() / 255.0 - 0.5, torch.stack([xs, ys])[None].expand(M, -1, -1, -1)], 1)
+
+
+def shift_batch(x: torch.Tensor, y: torch.Tensor, shift: int,
+                gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each image of x (B, 3, H, W) moved by its own random (dx, dy) in [-shift, shift] (edges
+    replicated) and its boxes y (B, ..., 4) with it: new layouts from the ones recorded."""
+    H, W = x.shape[-2:]
+    padded = torch.nn.functional.pad(x.float(), (shift,) * 4, mode="replicate")
+    d = torch.randint(-shift, shift + 1, (len(x), 2), generator=gen)
+    out = torch.stack([padded[i, :, shift - dy:shift - dy + H, shift - dx:shift - dx + W]
+                       for i, (dx, dy) in enumerate(d.tolist())])
+    inside = torch.tensor([W, H, W, H], dtype=y.dtype)  # a box moved past an edge is cut there
+    moved = y + d.repeat(1, 2).view(len(x), *([1] * (y.dim() - 2)), 4).to(y.dtype)
+    return out, moved.clamp(min=torch.zeros_like(inside), max=inside)
+
+
 def pixel_boxes(frames: list[np.ndarray], boxes: list[np.ndarray], holdout: int = 5, iters: int = 2000,
                 seed: int = 0, shift: int = 0) -> dict[str, Any]:
     """A small conv net trained from scratch on frames[i] (n_i, H, W, 3) uint8 to boxes[i] (n_i, 4) of
     episode i, every `holdout`-th episode held out: the share of boxes within IoU 0.5 on the held-out
     frames and on (up to 512 of) the training frames, and the held-out error per coordinate. With
-    `shift` > 0 each training batch is moved by up to that many pixels (`models.box_reader.shift_batch`)."""
+    `shift` > 0 each training batch is moved by up to that many pixels (`shift_batch`)."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     test = np.zeros(len(frames), bool)

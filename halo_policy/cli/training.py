@@ -17,8 +17,7 @@ def cmd_train(args) -> None:
                                    ("batch_size", args.batch_size), ("seed", args.seed),
                                    ("vqa_weight", args.vqa_weight), ("vqa_schedule", args.vqa_schedule),
                                    ("vqa_questions", args.vqa_questions),
-                                   ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr),
-                                   ("object_weight", args.object_weight))
+                                   ("early_stop_epochs", args.early_stop_epochs), ("lr", args.lr))
                  if v is not None}
     policy_overrides = _parse_options(args.policy_option)
     if args.k is not None:
@@ -103,9 +102,6 @@ def add_commands(sub) -> None:
                    help="questions per episode in a batch, next to its action queries (default 8)")
     t.add_argument("--vqa-schedule", choices=("cotrain", "pretrain"),
                    help="cotrain (mixed batches, default) or pretrain: VQA alone first, then imitation")
-    t.add_argument("--object-weight", type=float,
-                   help="weight of an auxiliary loss predicting the annotated objects' positions from the hand "
-                        "at every query (default 0: none)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=cmd_train)
 

@@ -33,7 +33,6 @@ from halo_policy import recipe
 from halo_policy.envs.base import CAMERAS
 from halo_policy.eval.metrics import summarize
 from halo_policy.models import batch_keys as K
-from halo_policy.models.encoders import downsample_frames
 from halo_policy.workers import process_pool
 
 DEFAULT_SEED = 1_000_000
@@ -208,10 +207,6 @@ class ClosedLoopAgent:
             K.ACTIONS_SINCE: None if actions_since is None else
             torch.as_tensor(actions_since, dtype=torch.float32, device=self.device)[None],
         }
-        size = self.policy.config.frame_pixels(images.shape[1])
-        if size:
-            pixels = downsample_frames(images, size)
-            batch[K.PIXELS] = torch.as_tensor(pixels, device=self.device)[None]
         if "oracle" in obs:
             batch[K.ORACLE] = torch.as_tensor(obs["oracle"], dtype=torch.float32, device=self.device)[None]
         if "keyframe" in obs:

@@ -16,8 +16,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from halo_policy.models import batch_keys as K
-
 BATCH_QUESTIONS = 64
 
 
@@ -62,11 +60,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
         raise ValueError(f"{run_dir}/config.json names no question file; pass one")
     c = policy.config
     cache = open_cache(data_dir, d["backbone"]["identity"], d["image_size"])
-    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens, pixel_size=c.frame_pixels(d["image_size"]))
-    if policy.box_reader is not None:  # each frame read once, as in training
-        from halo_policy.train.box_reading import attach_box_reads
-
-        attach_box_reads(policy, episodes)
+    episodes = load_episodes(data_dir, cache, c.stride, c.max_text_tokens)
     held_out = set(d[f"{split}_episodes"]) if own_data else {e.index for e in episodes}
     asked = load_vqa(vqa_file, data_dir).records
     records = [r for r in asked if r.episode in held_out]
@@ -92,9 +86,7 @@ def evaluate_vqa(run_dir, data_dir=None, vqa_file=None, progress: bool = True, w
             batch = make_batch([e], rng, c.stride, c.horizon, 1)
             picks = [[vqa_pick(e, r.query_frame, encode_text(r.question, c.max_text_tokens) or [0], [0], r.question)
                       for r in chunk]]
-            add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride,
-                         {K.VQA_PIXELS: [e.pixels]} if e.pixels is not None else
-                         {K.VQA_BOX_READS: [e.box_reads]} if e.box_reads is not None else None)
+            add_vqa_keys(batch, [e], [e.features], [e.proprio], picks, c.stride)
             with torch.no_grad():
                 said = policy.answer(batch)[0]
             for r, predicted in zip(chunk, said):

@@ -3,16 +3,12 @@ C cameras, n backbone tokens, f feature size, P proprio, A action, H horizon, L 
 
 FEATURES = "features"  # (B, F, C, n, f) frozen-backbone tokens per frame and camera
 PROPRIO = "proprio"  # (B, F, P) at each frame's step
-PIXELS = "pixels"  # (B, F, C, s, s, 3) uint8 downsampled frames (PolicyConfig.pixel_keypoints); closed loop (B, C, s, s, 3)
-BOX_READS = "box_reads"  # (B, F, C, R) what the frozen box reader read from each frame (PolicyConfig.box_reader)
 STRIDE_ACTIONS = "stride_actions"  # (B, F, stride, A) the actions executed after each frame
 FRAME_VALID = "frame_valid"  # (B, F) bool, False on padding
 TEXT = "text"  # (B, L) Qwen3 token ids of the instruction
 TEXT_MASK = "text_mask"  # (B, L) bool
 QUERY_FEATURES = "query_features"  # (B, Q, C, n, f) the current observation of each query
 QUERY_PROPRIO = "query_proprio"  # (B, Q, P)
-QUERY_PIXELS = "query_pixels"  # (B, Q, C, s, s, 3) uint8, as PIXELS
-QUERY_BOX_READS = "query_box_reads"  # (B, Q, C, R), as BOX_READS
 QUERY_STEPS = "query_steps"  # (B, Q) control step of each query
 QUERY_STRIDES = "query_strides"  # (B, Q) = QUERY_STEPS // stride: the query sees strides before this
 TARGET_ACTIONS = "target_actions"  # (B, Q, H, A) the next H actions from each query
@@ -22,21 +18,16 @@ MEMORY_INPUT_NOW = "memory_input_now"  # closed loop: (B, C, M) the same for the
 FRAME_KEY = "frame_key"  # (B, F) bool: the frame is a keyframe (hand_designed memory, envs/keyframes.py)
 KEYFRAME = "keyframe"  # closed loop: (B,) bool, the current observation is a keyframe
 QUERY_ORACLE = "query_oracle"  # (B, Q, O) the privileged hidden variable at each query (oracle policy)
-QUERY_OBJECTS = "query_objects"  # (B, Q, O*3) annotated objects' positions from the hand (auxiliary loss)
 ORACLE = "oracle"  # closed loop: (B, O) the same at the current step
 ACTIONS_SINCE = "actions_since"  # closed loop: (B, stride, A) executed since the previous query
 # VQA co-training (optional; present when the batch carries questions): V questions per episode
 VQA_FEATURES = "vqa_features"  # (B, V, C, n, f) the observation at each question's frame
 VQA_PROPRIO = "vqa_proprio"  # (B, V, P)
-VQA_PIXELS = "vqa_pixels"  # (B, V, C, s, s, 3) uint8, as PIXELS
-VQA_BOX_READS = "vqa_box_reads"  # (B, V, C, R), as BOX_READS
 VQA_STEPS = "vqa_steps"  # (B, V) control step of each question's frame
 VQA_STRIDES = "vqa_strides"  # (B, V) = VQA_STEPS // stride
 VQA_QUESTION = "vqa_question"  # (B, V, L) Qwen3 ids of the question (in place of the instruction)
 VQA_QUESTION_MASK = "vqa_question_mask"  # (B, V, L) bool
 VQA_ANSWER = "vqa_answer"  # (B, V, La) compact answer-vocabulary indices ending in EOS
 VQA_ANSWER_MASK = "vqa_answer_mask"  # (B, V, La) bool, False on padding (and for absent questions)
-VQA_COPY_BOXES = "vqa_copy_boxes"  # (B, V, La, 4) the true box of each copy token in the answer (PolicyConfig.box_copy)
-VQA_RELATION_BOXES = "vqa_relation_boxes"  # (B, V, 2, C, 4) true boxes of a relation question's two objects per camera, else 0 (box_relation)
 VQA_FRAME_REFS = "vqa_frame_refs"  # (B, V, R) control steps of the frames each question names, -1: none
 FRAME_REFERENCE_SLOTS = 2  # R: the questions we generate name at most two frames

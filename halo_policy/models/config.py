@@ -88,21 +88,6 @@ class PolicyConfig:
     # 50 demonstrations: the first grasp succeeds 26 times in 50 instead of 7
     # (docs/experiments/2026-12-hand-localisation-v0.md)
     keypoints: int = 32
-    # self-attention blocks over the question's (or instruction's) tokens before the pooling, so each
-    # token is read in its context: on HeatStove (two seeds) it lifted counting, events and time
-    # frames by 2-15 points, on RetrieveObject it cost 9 points of counting
-    # (docs/experiments/2026-12-vqa-text-layers-v0.md)
-    text_layers: int = 0
-    # auxiliary object loss (TrainConfig.object_weight): > 0 adds a head that predicts, from each
-    # query's readout, this many numbers: the annotated objects' positions from the hand
-    # (train/dataset.py object_offsets). Training sets it from the data; the closed loop ignores it
-    object_dim: int = 0
-    # learned keypoints on the raw frames, downsampled to pixel_size (0: none): per camera a small
-    # conv net scores every pixel and a spatial softmax gives each keypoint's expected (x, y). The
-    # frozen tokens are 16 px apart; on ReturnToContainer the hand closed 3-5 cm off the block in y
-    # while the block filled a quarter of the wrist view. Needs the frames (PIXELS batch keys)
-    pixel_keypoints: int = 0
-    pixel_size: int = 32
     # the hand's proprioception in the memory's camera entries (the query step always has it). A
     # history of hand positions lets a policy extrapolate the demonstrated path instead of looking
     # where the object is (the copycat problem of imitation from history)
@@ -111,37 +96,14 @@ class PolicyConfig:
     # step, through a learned projection (train/vqa_data.py frame_reference_steps): the question's
     # own digits, pooled, hardly tell 13 from 31, and the memory entries are told apart by time
     frame_refs: bool = True
-    # a box reader (models/box_reader.py): a conv net on the full frames, fitted on the training
-    # episodes' annotated boxes before the policy trains (box_reader_iters steps, each frame shifted
-    # by up to box_reader_shift px), then frozen; a projection of each camera's read boxes joins that
-    # camera's embedding. The frozen token grid places 3-5 look-alike blocks no better than their mean
-    # box (docs/analysis.md). Training sets the slots: the objects, and the stems numbered by place
-    box_reader: bool = False
-    box_reader_iters: int = 1500
-    box_reader_shift: int = 8
-    box_reader_size: int = 0
-    box_reader_objects: tuple[str, ...] = ()
-    box_reader_stems: tuple[str, ...] = ()
-    # with the box reader, the text head writes each box of an answer as one copy token, and a
-    # pointer picks which memory read it copies (models/box_copy.py): written as digits, the read
-    # boxes stayed at the blind baseline even on the training episodes (docs/experiments/2026-12-vqa-box-copy-v0.md)
-    box_copy: bool = False
-    # with the copy, two more pointers pick the reads of the two objects a left/right (above/below)
-    # question names, in each camera, and the difference of their centres adds to the answer's logits
-    # (models/box_copy.py): with the copy alone those answers stayed at blind on HeatStove; with it
-    # they reach 0.99 there (docs/experiments/2026-12-vqa-box-relation-v0.md)
-    box_relation: bool = False
 
     def __post_init__(self):
         check_field_types(self)
         if self.attention not in attention_names():
             raise ValueError(f"PolicyConfig.attention must be one of {attention_names()}, got {self.attention!r}")
-        for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens",
-                     "pixel_size"):
+        for name in ("d_model", "n_heads", "window", "k", "horizon", "stride", "feature_dim", "n_tokens"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)}")
-        if self.text_layers < 0:
-            raise ValueError(f"PolicyConfig.text_layers must be 0 or more, got {self.text_layers}")
         if self.horizon < self.stride:
             raise ValueError(f"PolicyConfig.horizon ({self.horizon}) must cover a stride ({self.stride}): "
                              "the closed loop executes `stride` actions of each chunk")
@@ -154,25 +116,8 @@ class PolicyConfig:
                              "action dims")
         if self.memory_input not in ("images", "objects", "text"):
             raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
-        self.box_reader_objects = tuple(self.box_reader_objects)
-        self.box_reader_stems = tuple(self.box_reader_stems)
-        if self.box_reader and self.memory_input != "images":
-            raise ValueError(f"PolicyConfig.box_reader reads the frames into image memory entries, not "
-                             f"memory_input={self.memory_input!r}")
-        if self.box_reader and self.pixel_keypoints:
-            raise ValueError("PolicyConfig.box_reader and pixel_keypoints both read the frames; choose one")
-        if self.box_copy and not self.box_reader:
-            raise ValueError("PolicyConfig.box_copy copies the box reader's reads; set box_reader=true as well")
-        if self.box_relation and not self.box_copy:
-            raise ValueError("PolicyConfig.box_relation points at reads as the box copy does; set box_copy=true as well")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
-
-    def frame_pixels(self, image_size: int) -> int:
-        """The size the policy reads the frames at (0: it does not read them)."""
-        if self.pixel_keypoints:
-            return self.pixel_size
-        return image_size if self.box_reader else 0
 
     @property
     def entries_per_stride(self) -> int:
@@ -191,11 +136,7 @@ class PolicyConfig:
         options removed since then are dropped where the run left them off. Raises a ValueError naming
         the fields this version does not know (a run saved by another one), or a removed option the
         run was trained with."""
-        saved = dict(saved)
-        for name, (off, record) in REMOVED_OPTIONS.items():
-            if name in saved and saved.pop(name) != off:
-                raise ValueError(f"the run was trained with {name}, an option removed after its study "
-                                 f"({record}) found it did not help; retrain it without the option")
+        saved = drop_removed(saved, REMOVED_OPTIONS)
         unknown = sorted(set(saved) - {f.name for f in fields(cls)})
         if unknown:
             raise ValueError(f"the saved policy config has fields this version of halo-policy does not know: "
@@ -203,10 +144,39 @@ class PolicyConfig:
         return cls(**({"token_positions": False, "keypoints": 0, "frame_refs": False} | saved))
 
 
+# a removed option's setting that acted only with its switch on (pixel_size with pixel_keypoints,
+# box_reader_iters with box_reader): any saved value loads, since the switch's own entry refuses the
+# runs that used the option
+ANY_VALUE = object()
+
+
+def drop_removed(saved: dict, removed: dict) -> dict:
+    """`saved` without the `removed` options (name -> (off value, study)) it left off; a ValueError
+    names one the run was trained with."""
+    saved = dict(saved)
+    for name, (off, record) in removed.items():
+        if name in saved and off is not ANY_VALUE and saved[name] != off:
+            raise ValueError(f"the run was trained with {name}, an option removed after its study "
+                             f"({record}) found it did not help; retrain it without the option")
+        saved.pop(name, None)
+    return saved
+
+
 # options the experiments record found no help in, and deleted: name -> (the value that left it off,
 # the study). Runs that left them off still load
+BOX_READER = "docs/experiments/2026-12-vqa-box-reader-v0.md"
+CORRECTIONS = "docs/experiments/2026-12-returntocontainer-corrections-v0.md"
 REMOVED_OPTIONS = {
     "text_tokens": (1, "docs/experiments/2026-12-vqa-text-tokens-v0.md"),
     "memory_dropout": (0.0, "docs/experiments/2026-12-returntocontainer-action-entries-v0.md"),
     "entry_deltas": (False, "docs/experiments/2026-12-vqa-memorised-not-read-v0.md"),
+    "text_layers": (0, "docs/experiments/2026-12-vqa-text-layers-v0.md"),
+    "object_dim": (0, CORRECTIONS),
+    "pixel_keypoints": (0, CORRECTIONS),
+    "pixel_size": (ANY_VALUE, CORRECTIONS),
+    "box_reader": (False, BOX_READER),
+    **{name: (ANY_VALUE, BOX_READER) for name in ("box_reader_iters", "box_reader_shift", "box_reader_size",
+                                                 "box_reader_objects", "box_reader_stems")},
+    "box_copy": (False, "docs/experiments/2026-12-vqa-box-copy-other-tasks-v0.md"),
+    "box_relation": (False, "docs/experiments/2026-12-vqa-box-relation-third-v0.md"),
 }

@@ -1,5 +1,5 @@
 """The policy's encoders: time codes, the learned pooling of a camera's frozen tokens, spatial-softmax
-keypoints (over the tokens, or over the downsampled pixels), and the instruction or question encoder."""
+keypoints over the tokens, and the instruction or question encoder."""
 
 from __future__ import annotations
 
@@ -39,25 +39,21 @@ class AttentionPool(nn.Module):
 
 class TextEncoder(nn.Module):
     """Instruction (or question) token ids (B, L) -> one token (B, 1, d): hashed embeddings,
-    positions, `layers` self-attention blocks (PolicyConfig.text_layers), learned-query pooling."""
+    positions, learned-query pooling."""
 
-    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int, layers: int = 0):
+    def __init__(self, buckets: int, max_tokens: int, d: int, n_heads: int):
         super().__init__()
         self.buckets = buckets
         self.embed = nn.Embedding(buckets, d)
         # positions on the scale of the token embeddings (N(0, 1)): started 50 times smaller, the pooled
         # question was a bag of words, and "the burner left of the button?" read as its mirror
         self.pos = nn.Parameter(torch.randn(max_tokens, d))
-        self.context = nn.ModuleList(nn.TransformerEncoderLayer(d, n_heads, 4 * d, dropout=0.0, batch_first=True,
-                                                                norm_first=True) for _ in range(layers))
         self.query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         B, L = ids.shape
         x = self.embed(ids % self.buckets) + self.pos[:L]
-        for layer in self.context:
-            x = layer(x, src_key_padding_mask=~mask)
         y, _ = self.attn(self.query.expand(B, -1, -1), x, x, key_padding_mask=~mask, need_weights=False)
         return y
 
@@ -88,39 +84,3 @@ class SpatialKeypoints(nn.Module):
         attn = self.score[which](tokens).softmax(dim=-2)  # (..., n, K)
         coords = torch.einsum("...nk,nc->...kc", attn, self.grid)  # (..., K, 2)
         return self.out[which](coords.flatten(-2))
-
-
-def downsample_frames(frames, size: int):
-    """uint8 frames (..., H, W, 3) -> (..., size, size, 3) by block means (H and W multiples of size):
-    the pixel keypoints' input, the same in training (train/dataset.py) and in closed loop."""
-    import numpy as np
-
-    frames = np.asarray(frames)
-    *lead, H, W, ch = frames.shape
-    if H % size or W % size:
-        raise ValueError(f"frames of {H}x{W} px cannot be downsampled to PolicyConfig.pixel_size={size}; "
-                         "choose a divisor of the image size")
-    blocks = frames.reshape(*lead, size, H // size, size, W // size, ch).astype(np.float32).mean(axis=(-4, -2))
-    return blocks.round().astype(np.uint8)
-
-
-class PixelKeypoints(nn.Module):
-    """Per camera: a two-layer conv net scores every pixel of the downsampled frame for `keypoints`
-    maps; each map's spatial softmax (a learned temperature) gives an expected (x, y) in [-1, 1],
-    projected to one embedding (added to the camera's)."""
-
-    def __init__(self, d: int, size: int, num_cameras: int, keypoints: int, hidden: int = 16):
-        super().__init__()
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
-        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (s*s, 2)
-        self.score = nn.ModuleList(nn.Sequential(nn.Conv2d(3, hidden, 3, padding=1), nn.GELU(),
-                                                 nn.Conv2d(hidden, keypoints, 1)) for _ in range(num_cameras))
-        self.log_temperature = nn.Parameter(torch.zeros(num_cameras, keypoints))
-        self.out = nn.ModuleList(nn.Linear(2 * keypoints, d) for _ in range(num_cameras))
-
-    def forward(self, pixels: torch.Tensor, which: int) -> torch.Tensor:
-        lead = pixels.shape[:-3]
-        x = pixels.reshape(-1, *pixels.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0 - 0.5  # (M, 3, s, s)
-        scores = self.score[which](x).flatten(2) * self.log_temperature[which].exp()[:, None]  # (M, K, s*s)
-        coords = scores.softmax(dim=-1) @ self.grid  # (M, K, 2)
-        return self.out[which](coords.flatten(1)).reshape(*lead, -1)

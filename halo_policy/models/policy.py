@@ -16,15 +16,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from halo_policy.answers import RELATION_WORDS
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
-from halo_policy.models.box_copy import BoxCopy
-from halo_policy.models.box_reader import BoxReader
 from halo_policy.models.config import PROPRIO_VELOCITY, PolicyConfig
-from halo_policy.models.encoders import AttentionPool, PixelKeypoints, SpatialKeypoints, TextEncoder, time_embedding
-from halo_policy.models.text import encode_text
-from halo_policy.models.text_head import COPY_INDEX, AnswerVocabulary, TextHead
+from halo_policy.models.encoders import AttentionPool, SpatialKeypoints, TextEncoder, time_embedding
+from halo_policy.models.text_head import AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MemoryTransformer
 
 
@@ -36,14 +32,9 @@ class HaloPolicy(nn.Module):
         self.pool = AttentionPool(c.feature_dim, d, c.n_heads, num_queries=C,
                                   n_tokens=c.n_tokens if c.token_positions else 0)
         self.keypoints = (SpatialKeypoints(c.feature_dim, d, c.n_tokens, C, c.keypoints) if c.keypoints else None)
-        self.pixel_keypoints = (PixelKeypoints(d, c.pixel_size, C, c.pixel_keypoints) if c.pixel_keypoints else None)
-        self.box_reader = self.box_read_proj = None
-        if c.box_reader and c.box_reader_objects:  # before training sets the slots there is nothing to read
-            self.box_reader = BoxReader(C, c.box_reader_objects, c.box_reader_stems, c.box_reader_size).requires_grad_(False)
-            self.box_read_proj = nn.ModuleList(nn.Linear(5 * len(c.box_reader_objects), d) for _ in range(C))
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, d), nn.GELU(), nn.Linear(d, d))
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads, c.text_layers)
+        self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
         self.time_proj = nn.Linear(d, d)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
@@ -63,14 +54,10 @@ class HaloPolicy(nn.Module):
         for name, dim in (("action", c.action_dim), ("proprio", c.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
-        self.object_head = (nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, c.object_dim))
-                            if c.object_dim else None)
         self.text_head = None
         if c.answer_vocab:
             self.text_head = TextHead(d, c.n_heads, c.answer_vocab, c.max_answer_tokens, c.dropout)
             self.register_buffer("answer_ids", torch.full((c.answer_vocab,), -1, dtype=torch.long))
-        self.box_copy = (BoxCopy(d, C, len(c.box_reader_objects), c.box_reader_size, c.box_relation)
-                         if c.box_copy and c.answer_vocab and self.box_reader is not None else None)
         self.frame_ref_proj = (nn.ModuleList(nn.Linear(d, d) for _ in range(K.FRAME_REFERENCE_SLOTS))
                                if c.answer_vocab and c.frame_refs else None)
         keep = torch.ones(c.proprio_dim)
@@ -101,39 +88,22 @@ class HaloPolicy(nn.Module):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
         return emb if self.config.use_time else torch.zeros_like(emb)
 
-    def _camera(self, tokens, which, pixels=None, reads=None):
-        """One camera's tokens (..., n, f) (and frames (..., s, s, 3), or what the box reader read from
-        them (..., 5 * slots)) -> its embedding (..., d): pooled content plus keypoints."""
+    def _camera(self, tokens, which):
+        """One camera's tokens (..., n, f) -> its embedding (..., d): pooled content plus keypoints."""
         emb = self.pool(tokens, which)
         if self.keypoints is not None:
             emb = emb + self.keypoints(tokens, which)
-        if self.pixel_keypoints is not None:
-            emb = emb + self.pixel_keypoints(pixels, which)
-        if self.box_reader is not None:
-            if reads is None:  # closed loop: read the live frame (training reads each frame once, up front)
-                with torch.no_grad():
-                    reads = self.box_reader(pixels, which)
-            emb = emb + self.box_read_proj[which](reads)
         return emb
 
-    def embed_observations(self, features, proprio, steps, pixels=None, with_proprio: bool = True, reads=None):
-        """features (..., C, n, f), proprio (..., P), steps (...), and with pixel keypoints or a box
-        reader the frames (..., C, s, s, 3) or the box reads (..., C, R) -> per-camera embeddings
-        (..., C, d); `with_proprio` False leaves the proprioception out (memory entries with
-        memory_proprio=False)."""
-        return self._cameras(features, pixels, reads) + self._extra(proprio, steps, with_proprio)[..., None, :]
+    def embed_observations(self, features, proprio, steps, with_proprio: bool = True):
+        """features (..., C, n, f), proprio (..., P), steps (...) -> per-camera embeddings (..., C, d);
+        `with_proprio` False leaves the proprioception out (memory entries with memory_proprio=False)."""
+        return self._cameras(features) + self._extra(proprio, steps, with_proprio)[..., None, :]
 
-    def _cameras(self, features, pixels=None, reads=None):
+    def _cameras(self, features):
         """Each camera's image embedding and entry type (..., C, d), without time or proprioception."""
         C = self.config.num_cameras
-        if self.pixel_keypoints is not None and pixels is None:
-            raise ValueError(f"policy {self.config.policy!r} has pixel keypoints and needs the frames "
-                             f"({K.PIXELS!r}, {K.QUERY_PIXELS!r} in training, {K.PIXELS!r} in closed loop)")
-        if self.box_reader is not None and pixels is None and reads is None:
-            raise ValueError(f"policy {self.config.policy!r} has a box reader and needs the frames ({K.PIXELS!r}) "
-                             f"or their box reads ({K.BOX_READS!r}, {K.QUERY_BOX_READS!r}, {K.VQA_BOX_READS!r})")
-        cams = torch.stack([self._camera(features[..., i, :, :], i, None if pixels is None else pixels[..., i, :, :, :],
-                                         None if reads is None else reads[..., i, :]) for i in range(C)], dim=-2)
+        cams = torch.stack([self._camera(features[..., i, :, :], i) for i in range(C)], dim=-2)
         return cams + self.entry_type[:C]
 
     def _extra(self, proprio, steps, with_proprio: bool = True):
@@ -180,7 +150,7 @@ class HaloPolicy(nn.Module):
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
             emb = self.embed_memory_inputs(batch[K.MEMORY_INPUT], proprio, frame_steps)  # (B, F, C, d)
         else:
-            cams = self._cameras(feats, batch.get(K.PIXELS), batch.get(K.BOX_READS))  # (B, F, C, d)
+            cams = self._cameras(feats)  # (B, F, C, d)
             emb = cams + self._extra(proprio, frame_steps, c.memory_proprio)[..., None, :]
         if c.action_entries:
             act_emb = self.embed_actions(batch[K.STRIDE_ACTIONS], frame_steps)  # (B, F, d)
@@ -203,8 +173,7 @@ class HaloPolicy(nn.Module):
         of the instruction."""
         B, V = batch[K.VQA_STEPS].shape
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
-        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS],
-                                      batch.get(K.VQA_PIXELS), reads=batch.get(K.VQA_BOX_READS))
+        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         question = question.view(B, V, *question.shape[1:])
         if self.frame_ref_proj is not None and K.VQA_FRAME_REFS in batch:
@@ -218,17 +187,14 @@ class HaloPolicy(nn.Module):
         codes = time_embedding(refs.clamp_min(0), d) * (refs >= 0)[..., None]  # (..., R, d)
         return sum(proj(codes[..., r, :]) for r, proj in enumerate(self.frame_ref_proj))
 
-    def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0,
-                object_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
-        """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions)
-        + object_weight * L_obj (the objects' positions from the hand, when the batch has them).
+    def forward(self, batch: dict, vqa_weight: float = 1.0, il_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+        """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
         Action queries and questions share one pass over the memory."""
         c = self.config
         entries, entry_valid = self._memory(batch)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, 1, d)
         q_steps = batch[K.QUERY_STEPS]
-        q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps,
-                                        batch.get(K.QUERY_PIXELS), reads=batch.get(K.QUERY_BOX_READS))  # (B, Q, C, d)
+        q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]
@@ -243,127 +209,25 @@ class HaloPolicy(nn.Module):
         l1 = (F.l1_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * c.action_dim).clamp_min(1)
         loss = il_weight * l1
         metrics = {"l1": float(l1.detach())}
-        if object_weight and self.object_head is not None and K.QUERY_OBJECTS in batch:
-            # smooth l1 on positions in OBJECT_SCALE units: a dense signal of where things are, which
-            # 50 demonstrations' actions alone teach too weakly
-            obj = F.smooth_l1_loss(self.object_head(out[:, :Q, -1]), batch[K.QUERY_OBJECTS])
-            loss = loss + object_weight * obj
-            metrics["object_loss"] = float(obj.detach())
         if has_vqa:
             answers, amask = batch[K.VQA_ANSWER].flatten(0, 1), batch[K.VQA_ANSWER_MASK].flatten(0, 1)
-            B, V, La = batch[K.VQA_ANSWER].shape
-            reads = self._copy_reads(batch) if self.box_copy is not None else None
-            relation = {}  # the relation's pointer scores, kept where the text head computes them
-            extra = self._relation_logits(reads, B, V, relation)
-            ce, acc, states = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask, extra)
+            ce, acc = self.text_head.loss(out[:, Q:].flatten(0, 1), answers, amask)
             metrics |= {"vqa_ce": float(ce.detach()), "vqa_token_acc": float(acc)}
-            states = states.view(B, V, La, -1)
-            if reads is not None and K.VQA_COPY_BOXES in batch:
-                scores, boxes, seen = self._copy_pointer(states, reads)
-                right = self.box_copy.targets(batch[K.VQA_COPY_BOXES], boxes, seen)  # (B, V, L, S)
-                on = right.any(-1) & (batch[K.VQA_ANSWER] == COPY_INDEX) & batch[K.VQA_ANSWER_MASK]
-                if bool(on.any()):
-                    copy_ce, copy_acc = self.box_copy.pointer_loss(scores[on], right[on])
-                    ce = ce + copy_ce
-                    metrics |= {"copy_ce": float(copy_ce.detach()), "copy_acc": float(copy_acc)}
-            if extra is not None and K.VQA_RELATION_BOXES in batch:
-                # the two pointers, at the answer's first token, toward the reads of the objects named,
-                # in each camera that saw them
-                truth = batch[K.VQA_RELATION_BOXES]  # (B, V, 2, C, 4), zeros where not a relation or not seen
-                *_, seen, boxes = reads
-                right = self.box_copy.relation_targets(truth, boxes, seen)  # (B, V, 2, C, S)
-                scores, on = relation["scores"][:, :, 0], right.any(-1)  # (B, V, 2, C, S), (B, V, 2, C)
-                if bool(on.any()):
-                    relation_ce, relation_acc = self.box_copy.pointer_loss(scores[on], right[on])
-                    ce = ce + relation_ce
-                    metrics |= {"relation_ce": float(relation_ce.detach()), "relation_acc": float(relation_acc)}
             loss = loss + vqa_weight * ce
         return loss, metrics
 
-    def _copy_pointer(self, states: torch.Tensor, reads: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The box copy's pointer for the text head's states (B, V, L, d) over the batch's `_copy_reads`
-        -> its scores (B, V, L, S), the reads' boxes in pixels (B, V, S, 4) and which it may point at."""
-        named, keys, keys_now, seen, boxes = reads
-        return self.box_copy.scores(states, named, keys, keys_now, seen), boxes, seen
-
-    def _relation_logits(self, reads: tuple | None, B: int, V: int, keep: dict | None = None):
-        """The box relation's logits as the text head adds them to an answer's first token (states
-        (B * V, 1, d) -> (B * V, 1, vocab)), nonzero only on the relation words; None without
-        box_relation. `keep["scores"]` gets its pointers' scores (B, V, 1, 2, C, S), for their loss."""
-        if reads is None or self.box_copy.relation is None:
-            return None
-        named, keys, keys_now, seen, boxes = reads
-        words = self._relation_words()
-        have = words >= 0
-
-        def extra(states: torch.Tensor) -> torch.Tensor:
-            logits, scores = self.box_copy.relation_logits(states.view(B, V, *states.shape[1:]), named, keys,
-                                                           keys_now, seen, boxes)
-            if keep is not None:
-                keep["scores"] = scores
-            full = logits.new_zeros(*logits.shape[:-1], self.config.answer_vocab)
-            return full.index_copy(-1, words[have], logits[..., have]).flatten(0, 1)
-        return extra
-
-    def _relation_words(self) -> torch.Tensor:
-        """The answer vocabulary's indices of RELATION_WORDS (4,), -1 for a word its answers never used."""
-        ids = [encode_text(w, 2) for w in RELATION_WORDS]
-        if any(len(i) != 1 for i in ids):
-            raise ValueError(f"box_relation needs each of {RELATION_WORDS} to be one Qwen3 token; got {ids}")
-        match = self.answer_ids[None] == torch.tensor(ids, device=self.answer_ids.device)  # (4, vocab)
-        return torch.where(match.any(-1), match.float().argmax(-1), -1)
-
-    def _copy_reads(self, batch: dict) -> tuple:
-        """What the box copy's pointers choose from, per question: the time code of the frame it names
-        (B, V, d), the keys of the memory's reads (B, Sm, d) and of its own frame's (B, V, Sn, d), which
-        reads it may point at (B, V, Sm + Sn): the memory frames before the question's (as its
-        retrieval sees them), then its own, and their boxes in pixels (B, V, Sm + Sn, 4)."""
-        c, d = self.config, self.config.d_model
-        valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
-        B, Fr = valid.shape
-        V = batch[K.VQA_STEPS].shape[1]
-        steps = (torch.arange(Fr, device=valid.device) * c.stride).expand(B, Fr)
-        keys, boxes, present = (x.flatten(1, 2) for x in self.box_copy.reads(batch[K.BOX_READS],
-                                                                                time_embedding(steps, d)))
-        keys_now, boxes_now, present_now = self.box_copy.reads(batch[K.VQA_BOX_READS],
-                                                               time_embedding(batch[K.VQA_STEPS], d))
-        per_frame = keys.shape[1] // Fr  # cameras x slots
-        before = (torch.arange(Fr, device=valid.device)[None, None] < batch[K.VQA_STRIDES][..., None]) & valid[:, None]
-        seen = torch.cat([present[:, None] & before.repeat_interleave(per_frame, -1), present_now], -1)
-        refs = batch[K.VQA_FRAME_REFS][..., 0]
-        named = time_embedding(refs.clamp_min(0), d) * (refs >= 0)[..., None]
-        return named, keys, keys_now, seen, torch.cat([boxes[:, None].expand(B, V, -1, 4), boxes_now], 2)
-
     @torch.no_grad()
     def answer(self, batch: dict) -> list[list[str]]:
-        """Greedy answers to the batch's questions, as text: (B, V) strings, a copied box where the
-        head emitted the copy token (box_copy)."""
-        from halo_policy.answers import format_box
-
+        """Greedy answers to the batch's questions, as text: (B, V) strings."""
         if self.text_head is None:
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
         entries, entry_valid = self._memory(batch)
         out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
                             batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
         B, V = batch[K.VQA_STEPS].shape
-        reads = self._copy_reads(batch) if self.box_copy is not None else None
-        tokens, states = self.text_head.greedy(out.flatten(0, 1), self._relation_logits(reads, B, V))
-        tokens = tokens.view(B, V, -1)
-        picked = None
-        if reads is not None:
-            scores, boxes, _ = self._copy_pointer(states.view(B, V, *states.shape[1:]), reads)
-            at = scores.argmax(-1)  # (B, V, L)
-            picked = boxes.gather(2, at[..., None].expand(*at.shape, 4)).round().long().tolist()
+        tokens = self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
         vocab = AnswerVocabulary.from_ids(self.answer_ids.tolist())
-        texts = []
-        for b in range(B):
-            row = []
-            for v in range(V):
-                said = tokens[b, v].tolist()
-                copies = [format_box(picked[b][v][i]) for i, t in enumerate(said) if t == COPY_INDEX] if picked else ()
-                row.append(vocab.decode(said, copies))
-            texts.append(row)
-        return texts
+        return [[vocab.decode(tokens[b, v].tolist()) for v in range(V)] for b in range(B)]
 
     # --- closed loop -------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -426,7 +290,7 @@ class HaloPolicy(nn.Module):
         """(the action chunk (B, horizon, A) in env units, the frame's memory entries (B, C, d)) of a
         query at `steps` on the memory as it stands."""
         c = self.config
-        cams = self._cameras(obs[K.FEATURES], obs.get(K.PIXELS))  # (B, C, d)
+        cams = self._cameras(obs[K.FEATURES])  # (B, C, d)
         obs_emb = cams + self._extra(obs[K.PROPRIO], steps)[:, None]
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
         out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))

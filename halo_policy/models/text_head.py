@@ -12,8 +12,7 @@ ids decoded are still Qwen3 ids, so `decode` returns real text.
 
 from __future__ import annotations
 
-import re
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import torch
@@ -26,89 +25,53 @@ EOS = 0  # index of the end-of-answer token in every AnswerVocabulary
 BOS_BUCKET = 0  # input embedding slot of the start token (index 0 is EOS as an output, BOS as an input)
 
 
-COPY = -2  # the Qwen3-id stand-in of the copy token: a box the policy copies from its memory's reads
-COPY_INDEX = 1  # its compact index, in a vocabulary built with copy=True
-BOX_TEXT = re.compile(r"\[\d+, \d+, \d+, \d+\]")  # a box as answers write it (vqa/describe.py format_box)
-
-
 class AnswerVocabulary:
-    """Qwen3 ids of the training answers <-> compact output indices (0 is end-of-answer). With
-    `copy`, index 1 is the copy token, and every box in an answer is that one token instead of its
-    digits (PolicyConfig.box_copy); `decode` writes the copied boxes back in."""
+    """Qwen3 ids of the training answers <-> compact output indices (0 is end-of-answer). A box is
+    written as ordinary tokens, its digits and brackets."""
 
-    def __init__(self, qwen_ids: Iterable[int], copy: bool = False):
-        self.ids = [-1] + ([COPY] if copy else []) + sorted({int(i) for i in qwen_ids} - {-1, COPY})
+    def __init__(self, qwen_ids: Iterable[int]):
+        self.ids = [-1] + sorted({int(i) for i in qwen_ids} - {-1})
         self.index = {q: i for i, q in enumerate(self.ids)}
 
     def __len__(self) -> int:
         return len(self.ids)
 
-    @property
-    def copy_index(self) -> int | None:
-        return self.index.get(COPY)
-
     @classmethod
     def from_ids(cls, ids: Iterable[int]) -> "AnswerVocabulary":
         """The vocabulary a policy saved (its `answer_ids` buffer)."""
         ids = [int(i) for i in ids]
-        vocab = cls(ids, copy=COPY in ids)
+        vocab = cls(ids)
         if vocab.ids != ids:
             raise ValueError(f"answer ids {ids[:8]}... are not a saved answer vocabulary")
         return vocab
 
     @classmethod
-    def from_answers(cls, answers: Iterable[str], copy: bool = False) -> "AnswerVocabulary":
+    def from_answers(cls, answers: Iterable[str]) -> "AnswerVocabulary":
         from halo_policy.models.text import encode_text
 
-        return cls((i for a in answers for piece in _pieces(a, copy) if piece is not None
-                    for i in encode_text(piece, 10_000)), copy)
+        return cls(i for a in answers for i in encode_text(a, 10_000))
 
     def encode(self, answer: str, max_tokens: int) -> np.ndarray:
-        """Compact indices of `answer` followed by EOS (its boxes as copy tokens in a copy vocabulary);
-        ids outside the vocabulary raise KeyError, an answer longer than `max_tokens - 1` tokens raises
-        ValueError (never trained cut short)."""
+        """Compact indices of `answer` followed by EOS; ids outside the vocabulary raise KeyError, an
+        answer longer than `max_tokens - 1` tokens raises ValueError (never trained cut short)."""
         from halo_policy.models.text import encode_text
 
-        out = []
-        for piece in _pieces(answer, self.copy_index is not None):
-            out += [self.copy_index] if piece is None else [self.index[i] for i in encode_text(piece, 10_000)]
+        out = [self.index[i] for i in encode_text(answer, 10_000)]
         if len(out) > max_tokens - 1:
             raise ValueError(f"answer {answer!r} has more than {max_tokens - 1} tokens; raise "
                              "PolicyConfig.max_answer_tokens")
         return np.array(out + [EOS], np.int64)
 
-    def decode(self, indices: Iterable[int], copies: Iterable[str] = ()) -> str:
-        """Text of the compact indices up to the first EOS; each copy token becomes the next of `copies`
-        (the boxes the policy copied), or nothing when they run out."""
+    def decode(self, indices: Iterable[int]) -> str:
+        """Text of the compact indices up to the first EOS."""
         from halo_policy.models.text import qwen3_tokenizer
 
-        copies, text, ids = iter(copies), [], []
+        ids = []
         for i in indices:
             if int(i) == EOS:
                 break
-            if self.ids[int(i)] == COPY:
-                text += [qwen3_tokenizer().decode(ids), next(copies, "")]
-                ids = []
-            else:
-                ids.append(self.ids[int(i)])
-        return "".join(text) + qwen3_tokenizer().decode(ids)
-
-
-def copied_boxes(answer: str) -> list[list[int]]:
-    """The boxes of `answer`, in order: what its copy tokens stand for (the same BOX_TEXT as `encode`)."""
-    return [[int(v) for v in m.group(0)[1:-1].split(",")] for m in BOX_TEXT.finditer(answer)]
-
-
-def _pieces(answer: str, copy: bool) -> list[str | None]:
-    """An answer split into its text and (with `copy`) its boxes, None standing for each box."""
-    if not copy:
-        return [answer]
-    out: list[str | None] = []
-    at = 0
-    for m in BOX_TEXT.finditer(answer):
-        out += [answer[at:m.start()], None]
-        at = m.end()
-    return [p for p in out + [answer[at:]] if p != ""]
+            ids.append(self.ids[int(i)])
+        return qwen3_tokenizer().decode(ids)
 
 
 class TextHead(nn.Module):
@@ -125,10 +88,9 @@ class TextHead(nn.Module):
         self.mlp = MLP(d, 4 * d, dropout)
         self.out = nn.Linear(d, vocab_size)
 
-    def hidden(self, context: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    def logits(self, context: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """context (M, T, d) the query step's backbone outputs; inputs (M, L) compact indices starting
-        with BOS -> (M, L, d) the state each next token is read from (by the output layer, and by a
-        box copy's pointer)."""
+        with BOS -> (M, L, vocab) logits of the next token at every position."""
         L = inputs.shape[1]
         x = self.embed(inputs) + self.pos[:L]
         causal = torch.triu(torch.ones(L, L, dtype=torch.bool, device=x.device), 1)
@@ -136,50 +98,33 @@ class TextHead(nn.Module):
         x = x + self.self_attn(h, h, h, attn_mask=causal, need_weights=False)[0]
         x = x + self.cross_attn(self.norm2(x), context, context, need_weights=False)[0]
         x = x + self.mlp(self.norm3(x))
-        return self.norm_out(x)
+        return self.out(self.norm_out(x))
 
-    def logits(self, context: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-        """-> (M, L, vocab) logits of the next token at every position."""
-        return self.out(self.hidden(context, inputs))
-
-    def loss(self, context: torch.Tensor, answers: torch.Tensor, mask: torch.Tensor,
-             extra: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Teacher-forced cross-entropy. answers (M, L) compact indices ending in EOS, mask (M, L);
-        `extra` maps the first token's states (M, 1, d) to logits added to the output layer's there
-        (box relation, whose answers are one word).
-        Returns (mean loss over answer tokens, token accuracy, the states (M, L, d))."""
+    def loss(self, context: torch.Tensor, answers: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher-forced cross-entropy. answers (M, L) compact indices ending in EOS, mask (M, L).
+        Returns (mean loss over answer tokens, token accuracy)."""
         inputs = torch.cat([torch.full_like(answers[:, :1], BOS_BUCKET), answers[:, :-1]], dim=1)
-        states = self.hidden(context, inputs)
-        logits = self.out(states)
-        if extra is not None:
-            logits = torch.cat([logits[:, :1] + extra(states[:, :1]), logits[:, 1:]], dim=1)
+        logits = self.logits(context, inputs)
         m = mask.float()
         ce = F.cross_entropy(logits.flatten(0, 1), answers.flatten(), reduction="none").view_as(m)
         loss = (ce * m).sum() / m.sum().clamp_min(1)
         acc = ((logits.argmax(-1) == answers).float() * m).sum() / m.sum().clamp_min(1)
-        return loss, acc, states
+        return loss, acc
 
     @torch.no_grad()
-    def greedy(self, context: torch.Tensor,
-               extra: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Greedy decoding (`extra` as in `loss`) -> (M, max_tokens) compact indices, everything after
-        the first EOS is EOS, and the states (M, max_tokens, d) each was read from (zeros after the
-        last step)."""
+    def greedy(self, context: torch.Tensor) -> torch.Tensor:
+        """Greedy decoding -> (M, max_tokens) compact indices; everything after the first EOS is EOS."""
         M = context.shape[0]
         seq = torch.full((M, 1), BOS_BUCKET, dtype=torch.long, device=context.device)
         done = torch.zeros(M, dtype=torch.bool, device=context.device)
-        out, states = [], []
+        out = []
         for _ in range(self.max_tokens):
-            state = self.hidden(context, seq)[:, -1]
-            logits = self.out(state) + (extra(state[:, None])[:, 0] if extra is not None and not out else 0.0)
-            nxt = logits.argmax(-1)
+            nxt = self.logits(context, seq)[:, -1].argmax(-1)
             nxt = torch.where(done, torch.full_like(nxt, EOS), nxt)
             out.append(nxt)
-            states.append(state)
             done |= nxt == EOS
             if bool(done.all()):
                 break
             seq = torch.cat([seq, nxt[:, None]], dim=1)
-        tokens, states = torch.stack(out, dim=1), torch.stack(states, dim=1)
-        pad = self.max_tokens - tokens.shape[1]
-        return F.pad(tokens, (0, pad), value=EOS), F.pad(states, (0, 0, 0, pad))
+        tokens = torch.stack(out, dim=1)
+        return F.pad(tokens, (0, self.max_tokens - tokens.shape[1]), value=EOS)

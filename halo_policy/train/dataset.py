@@ -21,7 +21,6 @@ from halo_policy.data.store import DatasetStore
 from halo_policy.envs.base import CAMERAS
 from halo_policy.models import batch_keys as K
 from halo_policy.models.text import encode_text
-from halo_policy.models.text_head import COPY_INDEX
 
 
 @dataclass
@@ -40,9 +39,6 @@ class EpisodeArrays:
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
     memory_input: np.ndarray | None = None  # (F, C, M) baselines/memory_inputs.py (sam2act_pp, remember)
-    objects: np.ndarray | None = None  # (F, O*3) object_offsets at each frame (auxiliary object loss)
-    pixels: np.ndarray | None = None  # (F, C, s, s, 3) uint8 downsampled frames (pixel keypoints)
-    box_reads: np.ndarray | None = None  # (F, C, R) float32, the frozen box reader's reads of the frames
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -56,14 +52,9 @@ class EpisodeArrays:
 
 
 def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_successful: bool = True,
-                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images",
-                  objects: bool = False, pixel_size: int = 0):
+                  augmented_caches=(), oracle: bool = False, keyframes: bool = False, memory_input: str = "images"):
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
-    `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events);
-    `objects` each frame's annotated object positions from the hand (`object_offsets`);
-    `pixel_size` > 0 the frames downsampled to that size (the policy's pixel keypoints)."""
-    from halo_policy.models.encoders import downsample_frames
-
+    `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
     store = DatasetStore(data_dir)
     out = []
     for i in store.existing_indices():
@@ -84,9 +75,6 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             oracle_feats = _oracle_features(path, ep, frame_steps) if oracle else None
             keys = _keyframes(path, ep, frame_steps) if keyframes else None
             vectors = _memory_input(path, ep, memory_input) if memory_input != "images" else None
-            offsets = object_offsets(path, ep.read("object_positions"), proprio, frame_steps) if objects else None
-            pixels = (np.stack([downsample_frames(ep.read(f"frames/{cam}"), pixel_size) for cam in CAMERAS], axis=1)
-                      if pixel_size else None)
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
@@ -98,26 +86,10 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
         copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors, objects=offsets,
-                                 pixels=pixels))
+                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out
-
-
-OBJECT_SCALE = 0.1  # metres: offsets on the table are a few tenths, so the targets are of order 1
-
-
-def object_offsets(path, positions, proprio, frame_steps) -> np.ndarray:
-    """(F, O*3): every annotated object's position minus the hand's (proprio[:3]) at each frame, in
-    units of OBJECT_SCALE, the auxiliary object loss's targets (models/policy.py)."""
-    if positions.shape[1] == 0:
-        raise ValueError(f"{path}: the episode has no object annotations (object_positions is empty), which "
-                         "the auxiliary object loss (--object-weight) predicts; train with --object-weight 0")
-    if not np.all(np.isfinite(positions)):
-        raise ValueError(f"{path}: object_positions holds NaN or infinite values")
-    rel = positions[frame_steps] - proprio[frame_steps, None, :3]
-    return (rel / OBJECT_SCALE).reshape(len(frame_steps), -1).astype(np.float32)
 
 
 def _oracle_features(path, ep, frame_steps) -> np.ndarray:
@@ -195,8 +167,7 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
     q_steps = np.zeros((B, Q), np.int64)
     targets = np.zeros((B, Q, horizon, A), np.float32)
     tmask = np.zeros((B, Q, horizon), bool)
-    sources, noisy_all, pixel_sources, query_frames = [], [], [], []
-    with_pixels = all(e.pixels is not None for e in episodes)
+    sources, noisy_all, query_frames = [], [], []
     for b, e in enumerate(episodes):
         Fe, T = e.num_frames, len(e.actions)
         noisy = e.proprio + (rng.normal(0.0, proprio_noise, e.proprio.shape) if proprio_noise else 0.0)
@@ -205,8 +176,6 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             source = ([e.features] + e.augmented)[rng.integers(len(e.augmented) + 1)]
         sources.append(source)
         noisy_all.append(noisy)
-        if with_pixels:  # the frames themselves: augmented on the fly, as the cached copies were
-            pixel_sources.append(_photometric(e.pixels, rng) if augment else e.pixels)
         feats[b, :Fe] = source[e.memory_frames]
         proprio[b, :Fe] = noisy[e.memory_frames]
         padded = np.zeros((Fe * stride + horizon, A), np.float32)
@@ -230,18 +199,6 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
             K.QUERY_FEATURES: torch.from_numpy(q_feats), K.QUERY_PROPRIO: torch.from_numpy(q_proprio),
             K.QUERY_STEPS: torch.from_numpy(q_steps), K.QUERY_STRIDES: torch.from_numpy(q_steps // stride),
             K.TARGET_ACTIONS: torch.from_numpy(targets), K.TARGET_MASK: torch.from_numpy(tmask)}
-    per_frame = {}  # arrays with a row per recorded frame that memory, queries and questions all read
-    if with_pixels:
-        per_frame[K.PIXELS, K.QUERY_PIXELS, K.VQA_PIXELS] = pixel_sources
-    if all(e.box_reads is not None for e in episodes):
-        per_frame[K.BOX_READS, K.QUERY_BOX_READS, K.VQA_BOX_READS] = [e.box_reads for e in episodes]
-    for (memory_key, query_key, _), arrays in per_frame.items():
-        mem = np.zeros((B, Fm, *arrays[0].shape[1:]), arrays[0].dtype)
-        at_queries = np.zeros((B, Q, *arrays[0].shape[1:]), arrays[0].dtype)
-        for b, e in enumerate(episodes):
-            mem[b, :e.num_frames] = arrays[b][e.memory_frames]
-            at_queries[b] = arrays[b][query_frames[b]]
-        batch[memory_key], batch[query_key] = torch.from_numpy(mem), torch.from_numpy(at_queries)
     if all(e.memory_input is not None for e in episodes):
         vec = np.zeros((B, Fm, *episodes[0].memory_input.shape[1:]), np.float32)
         for b, e in enumerate(episodes):
@@ -257,33 +214,15 @@ def make_batch(episodes, rng: np.random.Generator, stride: int, horizon: int, qu
         for b, e in enumerate(episodes):
             oracle[b] = e.oracle[query_frames[b]]
         batch[K.QUERY_ORACLE] = torch.from_numpy(oracle)
-    if all(e.objects is not None for e in episodes):
-        objects = np.zeros((B, Q, episodes[0].objects.shape[1]), np.float32)
-        for b, e in enumerate(episodes):
-            objects[b] = e.objects[query_frames[b]]
-        batch[K.QUERY_OBJECTS] = torch.from_numpy(objects)
     if questions:  # drawn with replacement; an episode without pairs gets masked-out slots
         picks = [[e.vqa[j] for j in rng.integers(len(e.vqa), size=questions)] if e.vqa else [] for e in episodes]
-        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride,
-                     {keys[2]: arrays for keys, arrays in per_frame.items()})
+        add_vqa_keys(batch, episodes, sources, noisy_all, picks, stride)
     return batch
 
 
-def _photometric(pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One episode's frames (F, C, s, s, 3) under one random brightness shift and contrast factor per
-    camera (data/augment.py's ranges)."""
-    from halo_policy.data.augment import BRIGHTNESS, CONTRAST, photometric
-
-    C = pixels.shape[1]
-    shift = rng.uniform(-BRIGHTNESS, BRIGHTNESS, (1, C, 1, 1, 1))
-    factor = rng.uniform(*CONTRAST, (1, C, 1, 1, 1))
-    return photometric(pixels, shift, factor, axes=(2, 3, 4))
-
-
-def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, per_frame=None) -> None:
+def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int) -> None:
     """Add the questions `picks[b]` (`train.vqa_data.VQAPick` each) of every episode,
-    at their frames, from the same feature source as the episode's memory (and `per_frame`, batch key
-    -> per-episode arrays with a row per frame: the frames or box reads, when the policy reads them)."""
+    at their frames, from the same feature source as the episode's memory."""
     B, V = len(episodes), max(1, max(len(p) for p in picks))
     _, C, n, f = episodes[0].features.shape
     Lq = max([len(p.question) for pick in picks for p in pick] or [1])
@@ -296,29 +235,17 @@ def add_vqa_keys(batch: dict, episodes, sources, proprios, picks, stride: int, p
     answer = np.zeros((B, V, La), np.int64)
     amask = np.zeros((B, V, La), bool)
     refs = np.full((B, V, K.FRAME_REFERENCE_SLOTS), -1, np.int64)
-    copy_boxes = np.zeros((B, V, La, 4), np.float32)
-    relation_boxes = np.zeros((B, V, 2, C, 4), np.float32)
     qmask[..., 0] = True  # an absent question still needs one visible token
-    per_frame = per_frame or {}
-    at_questions = {key: np.zeros((B, V, *arrays[0].shape[1:]), arrays[0].dtype) for key, arrays in per_frame.items()}
     for b, (e, pick) in enumerate(zip(episodes, picks)):
         for v, p in enumerate(pick):
             feats[b, v] = sources[b][p.frame]
-            for key, arrays in per_frame.items():
-                at_questions[key][b, v] = arrays[b][p.frame]
             proprio[b, v] = proprios[b][p.frame]
             steps[b, v] = e.frame_steps[p.frame]
             question[b, v, :len(p.question)], qmask[b, v, :len(p.question)] = p.question, True
             answer[b, v, :len(p.answer)], amask[b, v, :len(p.answer)] = p.answer, True
             refs[b, v] = p.frame_refs
-            if len(p.copy_boxes):  # the copy tokens, in order, and the boxes they stand for
-                copy_boxes[b, v, np.flatnonzero(p.answer == COPY_INDEX)] = p.copy_boxes
-            if len(p.relation_boxes):
-                relation_boxes[b, v] = p.relation_boxes.reshape(2, C, 4)
     batch |= {K.VQA_FEATURES: torch.from_numpy(feats), K.VQA_PROPRIO: torch.from_numpy(proprio),
               K.VQA_STEPS: torch.from_numpy(steps), K.VQA_STRIDES: torch.from_numpy(steps // stride),
               K.VQA_QUESTION: torch.from_numpy(question), K.VQA_QUESTION_MASK: torch.from_numpy(qmask),
               K.VQA_ANSWER: torch.from_numpy(answer), K.VQA_ANSWER_MASK: torch.from_numpy(amask),
-              K.VQA_FRAME_REFS: torch.from_numpy(refs), K.VQA_COPY_BOXES: torch.from_numpy(copy_boxes),
-              K.VQA_RELATION_BOXES: torch.from_numpy(relation_boxes)}
-    batch |= {key: torch.from_numpy(a) for key, a in at_questions.items()}
+              K.VQA_FRAME_REFS: torch.from_numpy(refs)}

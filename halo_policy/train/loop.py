@@ -25,7 +25,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from halo_policy import presets
-from halo_policy.models.config import check_field_types
+from halo_policy.models.config import check_field_types, drop_removed
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.dataset import (binary_action_dims, load_episodes, make_batch, normalization_stats,
                                        split_episodes)
@@ -54,9 +54,6 @@ class TrainConfig:
     vqa_questions: int = 8  # questions per episode in a batch, alongside its action queries
     vqa_schedule: str = "cotrain"  # or "pretrain": VQA alone for vqa_pretrain_epochs, then IL alone
     vqa_pretrain_epochs: int = 50
-    # auxiliary object loss: + object_weight * smooth-l1 of the annotated objects' positions from the
-    # hand, predicted from every action query (models/policy.py); 0: none
-    object_weight: float = 0.0
 
     def __post_init__(self):
         check_field_types(self)
@@ -65,7 +62,7 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.vqa_schedule not in VQA_SCHEDULES:
             raise ValueError(f"TrainConfig.vqa_schedule must be one of {VQA_SCHEDULES}, got {self.vqa_schedule!r}")
-        for name in ("vqa_weight", "object_weight", "max_minutes"):
+        for name in ("vqa_weight", "max_minutes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.early_stop_epochs < 0:
@@ -73,6 +70,17 @@ class TrainConfig:
                              f"{self.early_stop_epochs}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+
+    @classmethod
+    def from_saved(cls, saved: dict) -> "TrainConfig":
+        """The training settings a run saved, for --resume: a removed setting is dropped where the run
+        left it off; a ValueError names one the run was trained with (PolicyConfig.from_saved's rule)."""
+        return cls(**drop_removed(saved, REMOVED_TRAIN_OPTIONS))
+
+
+# training settings removed with the option they trained (models/config.py REMOVED_OPTIONS): name ->
+# (the value that left it off, the study)
+REMOVED_TRAIN_OPTIONS = {"object_weight": (0.0, "docs/experiments/2026-12-returntocontainer-corrections-v0.md")}
 
 
 # quick: minutes on 2 CPU cores (many short epochs over 50 demonstrations); paper: the paper's table.
@@ -124,9 +132,9 @@ def loss_weights(cfg: TrainConfig, epoch: int) -> tuple[float, float]:
 
 
 def train_step(model, batch, optimizer, scheduler, grad_clip: float, il_weight: float = 1.0,
-               vqa_weight: float = 0.0, object_weight: float = 0.0) -> dict:
+               vqa_weight: float = 0.0) -> dict:
     model.train()
-    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight, object_weight=object_weight)
+    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
@@ -173,7 +181,11 @@ def train(spec: TrainSpec) -> dict:
         saved = ckpt.read_config(out)
         # the run goes on as it was configured; only its time budget may be raised (a run stopped by
         # `max_minutes` then continues toward its epochs, on the same schedule)
-        cfg = TrainConfig(**(saved["train"] | {k: v for k, v in spec.train_overrides.items() if k in RESUME_OVERRIDES}))
+        try:
+            cfg = TrainConfig.from_saved(saved["train"] | {k: v for k, v in spec.train_overrides.items()
+                                                           if k in RESUME_OVERRIDES})
+        except ValueError as e:
+            raise ckpt.CheckpointError(f"{out / ckpt.CONFIG}: {e}") from None
         if rank == 0 and asdict(cfg) != saved["train"]:
             ckpt.write_config(out, saved | {"train": asdict(cfg)})
         ignored = resume_ignores(saved, spec)
@@ -215,29 +227,20 @@ def train(spec: TrainSpec) -> dict:
                  for k in range(cfg.augment_copies)]
     episodes = load_episodes(spec.data, cache, policy_cfg.stride, policy_cfg.max_text_tokens,
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
-                             keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input,
-                             objects=cfg.object_weight > 0,
-                             pixel_size=policy_cfg.frame_pixels(image_size))
+                             keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
                  "binary_actions": binary_action_dims(episodes)}
         if policy_cfg.memory_input != "images":
             found["memory_input_dim"] = int(episodes[0].memory_input.shape[2])
-        if cfg.object_weight > 0:
-            found["object_dim"] = int(episodes[0].objects.shape[1])
-        if policy_cfg.box_reader:
-            from halo_policy.train.box_reading import box_reader_slots
-
-            found |= box_reader_slots(spec.data, [e.index for e in train_eps]) | {"box_reader_size": image_size}
         policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
                                                          if k not in spec.policy_overrides})
     vocab = None
     if spec.vqa is not None:
         from halo_policy.train.vqa_data import attach_vqa
 
-        vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens,
-                                          copy=policy_cfg.box_copy, relation=policy_cfg.box_relation)
+        vocab, answer_tokens = attach_vqa(spec.vqa, spec.data, episodes, train_eps, policy_cfg.max_text_tokens)
         if not spec.resume:
             policy_cfg = dataclasses.replace(policy_cfg, answer_vocab=len(vocab), max_answer_tokens=answer_tokens)
 
@@ -263,20 +266,6 @@ def train(spec: TrainSpec) -> dict:
         state = saved_state["loop"]
         if world > 1:
             state["rng"] = saved_state["rank_rngs"][rank]
-    box_reader = None
-    if model.box_reader is not None:  # fitted once, before the policy trains; a resumed run has it
-        from halo_policy.train.box_reading import attach_box_reads, box_read_accuracy, fit_box_reader
-
-        fit = None if spec.resume else fit_box_reader(model, spec.data, train_eps, cfg.seed,
-                                                      progress=spec.progress and rank == 0)
-        attach_box_reads(model, episodes)
-        box_reader = {"fit": fit, "val": box_read_accuracy(model, spec.data, val_eps) if val_eps else None}
-        if rank == 0:
-            losses = "as saved" if fit is None else f"centre BCE {fit['centre_bce']:.3f}, edges L1 {fit['edges_l1']:.3f}"
-            placed = ", ".join(f"{cam} {r['box_iou50']} (visibility {r['visibility']})"
-                               for cam, r in (box_reader["val"] or {}).items())
-            print(f"box reader ({losses}); boxes within IoU 0.5 on the validation episodes: {placed or 'none held out'}",
-                  flush=True)
     train_model = model
     if world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(model)
@@ -285,7 +274,6 @@ def train(spec: TrainSpec) -> dict:
         ckpt.write_config(out, {
             "policy": policy_cfg.to_dict(), "train": asdict(cfg),
             "vqa": None if spec.vqa is None else str(Path(spec.vqa).resolve()),
-            "box_reader": box_reader,
             "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
                      "preset": manifest.get("preset"), "image_size": image_size,
                      # the query offsets the policy saw in training: `halo eval --replan` checks it
@@ -310,8 +298,7 @@ def train(spec: TrainSpec) -> dict:
                                cfg.queries_per_episode, cfg.proprio_noise, augment=True,
                                questions=cfg.vqa_questions if vocab is not None else 0)
             il_w, vqa_w = loss_weights(cfg, state["epoch"]) if vocab is not None else (1.0, 0.0)
-            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w,
-                                 cfg.object_weight)
+            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w)
             state["step"] += 1
             if writer:
                 for name, value in metrics.items():
@@ -356,7 +343,7 @@ def train(spec: TrainSpec) -> dict:
     return {"param_checksum": checksum, "ranks_equal": ranks_equal,"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
             "best_epoch": state["best_epoch"], "train_seconds": state["train_seconds"], "stop": stop_reason,
             "train_episodes": len(train_eps), "val_episodes": len(val_eps), "world_size": world,
-            "params": sum(p.numel() for p in model.parameters()), "box_reader": box_reader}
+            "params": sum(p.numel() for p in model.parameters())}
 
 
 def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
