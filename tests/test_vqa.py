@@ -6,9 +6,11 @@ from __future__ import annotations
 from collections import Counter
 
 import dataclasses
+import http.server
 import json
 import re
 import socket
+import threading
 from pathlib import Path
 
 import h5py
@@ -363,3 +365,39 @@ def test_look_alike_objects_are_numbered_left_to_right():
     assert [e.name for e in out.events] == ["picked_from_plate", "placed_on_plate2", "placed_on_plate0"]
     assert number_by_place(desc, ()) is desc
     assert desc.box(1, "agentview", "plate0")[0] == 40  # the input is left as it was
+
+
+class _FixedBody(http.server.BaseHTTPRequestHandler):
+    """A loopback web server that answers every request with status 200 and the class's body: what
+    a --base-url pointing at a web page or a broken proxy gets."""
+
+    body, content_type = b"", "text/html"
+
+    def do_POST(self):  # noqa: N802 (http.server's name)
+        self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        self.send_response(200)
+        self.send_header("Content-Type", self.content_type)
+        self.send_header("Content-Length", str(len(self.body)))
+        self.end_headers()
+        self.wfile.write(self.body)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.mark.parametrize("body, content_type", [(b"<html><body>It works!</body></html>", "text/html"),
+                                                (b"{not json", "application/json")])
+def test_a_body_that_is_no_chat_completion_is_one_line_naming_server_and_stage(datasets, tmp_path, monkeypatch,
+                                                                               body, content_type):
+    handler = type("Handler", (_FixedBody,), {"body": body, "content_type": content_type})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    monkeypatch.setenv("HALO_TEST_LLM_KEY", "key")
+    out = tmp_path / "q.jsonl"
+    url = f"http://127.0.0.1:{server.server_address[1]}/v1"
+    try:
+        with pytest.raises(VQAError, match=r"127\.0\.0\.1.*not (JSON|a chat completion).*stage generation, episode 0"):
+            generate_vqa(_llm_spec(datasets, out, url, client_retries=0))
+    finally:
+        server.shutdown()
+    assert not out.exists()

@@ -168,6 +168,12 @@ class CachedChat:
             raise VQAError(f"{self.where} answered HTTP {exc.status_code}: {exc.message}") from exc
         except oa.APIConnectionError as exc:  # includes timeouts
             raise VQAError(f"cannot reach the LLM server at {self.where}: {exc}") from exc
+        except ValueError as exc:  # a body that is no JSON at all (json.JSONDecodeError)
+            raise VQAError(f"{self.where} answered with a body that is not JSON ({exc}); is --base-url "
+                           "an OpenAI-compatible /v1 endpoint?") from exc
+        if not hasattr(resp, "choices"):  # the client hands back a non-JSON 200 body (an HTML page) as text
+            raise VQAError(f"{self.where} answered with a body that is not a chat completion: "
+                           f"{str(resp)[:80]!r}; is --base-url an OpenAI-compatible /v1 endpoint?")
         content = resp.choices[0].message.content if resp.choices else None
         usage = resp.usage
         return content or "", {"prompt_tokens": int(getattr(usage, "prompt_tokens", 0) or 0),
@@ -255,7 +261,10 @@ class OpenAIBackend:
     def _ask(self, model: str, messages: list[dict], schema: dict, parse, where: dict):
         """Send, parse strictly, retry with a correction; None (recorded in stats) once attempts are spent."""
         for attempt in range(self.cfg.max_attempts):
-            reply = self.chat.complete(self.chat.request_body(model, messages, schema))
+            try:
+                reply = self.chat.complete(self.chat.request_body(model, messages, schema))
+            except VQAError as exc:  # name the stage and episode the request was for
+                raise VQAError(f"{exc} (stage {where['stage']}, episode {where['episode']})") from exc
             try:
                 return parse(reply)
             except MalformedReply as exc:
