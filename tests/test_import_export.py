@@ -205,6 +205,17 @@ def test_lerobot_truncated_video_and_missing_key(tmp_path):
     assert no_episodes(tmp_path / "out3")
 
 
+def test_lerobot_feature_key_that_would_become_a_path_is_refused(tmp_path):
+    src = write_lerobot(tmp_path / "src", lerobot_episodes())
+    info_path = src / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["../../outside.wrist"] = info["features"].pop("observation.images.wrist")
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DataImportError, match=r"info\.json: feature key '\.\./\.\./outside\.wrist' is not a safe name"):
+        run_import(ImportSpec("lerobot", src, tmp_path / "out", image_size=48, progress=False))
+    assert no_episodes(tmp_path / "out")
+
+
 # ----------------------------------------------------------------------------- export
 
 

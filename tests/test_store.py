@@ -360,3 +360,31 @@ def test_datasets_made_with_a_removed_v0_task_are_refused_naming_the_v1_id(tmp_p
     with pytest.raises(DatasetError, match=r"HeatStove-v0.*HeatStove-v1"):
         store.read_manifest()
     assert path.is_file() and store.manifest_path.is_file()  # refused, not removed
+
+
+@pytest.mark.parametrize("camera", ["a/../../x", "/abs", "..", "wrist cam"])
+def test_names_that_would_become_paths_are_refused_on_write_read_validate_and_export(tmp_path: Path, camera,
+                                                                                   capsys) -> None:
+    ep = make_episode()
+    ep.cameras[1] = camera
+    ep.frames[camera] = ep.frames.pop("wrist")
+    with pytest.raises(DatasetError, match="camera .* is not a safe name"):
+        write_episode(tmp_path / "d", 0, ep)
+    assert DatasetStore(tmp_path / "d").episode_paths() == []
+    # a received file whose attribute was edited after writing: every reader refuses it, naming the file
+    path = write_episode(tmp_path / "r", 0, make_episode())
+    with h5py.File(path, "r+") as f:
+        f.attrs["cameras"] = np.array(["agentview", camera], dtype=h5py.string_dtype())
+    with pytest.raises(DatasetError, match=f"{path.name}.*camera .* is not a safe name"):
+        DatasetStore(tmp_path / "r").open_episode(0)
+    from halo_policy.cli import main
+
+    for argv in (["data", "validate", "--deep", str(tmp_path / "r")],
+                 ["data", "export", str(tmp_path / "r"), "--to", "lerobot", "--out", str(tmp_path / "x" / "out")]):
+        try:
+            code = main(argv)
+        except SystemExit as exc:
+            code = exc.code
+        out = capsys.readouterr()
+        assert code != 0 and "is not a safe name" in out.out + out.err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # nothing written beside or outside

@@ -16,10 +16,25 @@ Shapes (T control steps, F recorded frames, C cameras, O annotated objects):
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+
+# names that become parts of paths (cameras in exports and caches, tasks in output folders, feature keys
+# of imported datasets): letters, digits, '_', '.', '-', not starting with '.', so that a received
+# episode cannot name '../x' or an absolute path
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}")
+
+
+def check_name(value, what: str) -> str:
+    """`value` if it is a safe name (SAFE_NAME), else a ValueError naming `what` and the value."""
+    if not isinstance(value, str) or not SAFE_NAME.fullmatch(value):
+        raise ValueError(f"{what} {value!r} is not a safe name: use letters, digits, '_', '.' and '-' "
+                         "(not first), at most 100 characters")
+    return value
 
 
 @dataclass
@@ -56,6 +71,9 @@ class Episode:
 
     def validate(self) -> None:
         """Raise ValueError naming the first field whose shape disagrees with the others."""
+        check_name(self.task, "task")
+        for cam in self.cameras:
+            check_name(cam, "camera")
         T, F, C, O = self.num_steps, self.num_frames, len(self.cameras), len(self.object_names)
         expect = {
             "proprio": (self.proprio, (T, None)),

@@ -56,7 +56,7 @@ from typing import IO, Any
 import h5py
 import numpy as np
 
-from halo_policy.data.episode import Episode
+from halo_policy.data.episode import Episode, check_name
 from halo_policy.suite import removed_task_error
 
 FORMAT_VERSION = 1
@@ -305,6 +305,11 @@ class EpisodeReader:
             if removed:
                 raise DatasetError(removed)
             self.cameras: list[str] = [str(c) for c in f.attrs["cameras"]]
+            for name, what in [(str(f.attrs["task"]), "task")] + [(c, "camera") for c in self.cameras]:
+                try:
+                    check_name(name, what)
+                except ValueError as exc:  # a received episode naming a path
+                    raise DatasetError(f"{self.path}: {exc}") from exc
             self.object_names: list[str] = [str(n) for n in f.attrs["object_names"]]
             required = list(ARRAY_DTYPES) + [f"frames/{cam}" for cam in self.cameras]
             missing = [name for name in required if not isinstance(f.get(name), h5py.Dataset)]

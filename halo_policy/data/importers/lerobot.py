@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from halo_policy.data.episode import check_name
 from halo_policy.data.importers.base import (
     DataImportError, ImportSpec, SourceEpisode, check_frames, check_vector, default_camera_map,
 )
@@ -149,7 +150,11 @@ class LeRobotSource:
             if key not in self.features:
                 raise DataImportError(f"{info_path}: no feature {key!r} for the {role} (features: "
                                       f"{', '.join(self.features)})")
-        for key in self.cameras.values():
+        for cam, key in self.cameras.items():
+            try:  # the camera names our episodes; the key names the source's video folder
+                check_name(cam, "camera"), check_name(key, "feature key")
+            except ValueError as exc:
+                raise DataImportError(f"{info_path}: {exc}") from exc
             if self.features[key]["dtype"] not in ("video", "image"):
                 raise DataImportError(f"{info_path}: feature {key!r} is {self.features[key]['dtype']}, not a camera")
         self.data_path = self.info.get("data_path") or DEFAULT_DATA_PATH
