@@ -28,6 +28,7 @@ import numpy as np
 
 from halo_policy import presets
 from halo_policy.workers import process_pool
+from halo_policy.data.lock import holds
 
 DEFAULT_POLICIES = ("halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle")
 # Table III: retrieval in place of top-k, and HALO with other options (NAME:key=value)
@@ -146,6 +147,7 @@ def _run_cell(cell) -> list[dict[str, Any]]:
                  "error": f"{type(e).__name__}: {e}"} for c in cell.evaluations]
 
 
+@holds(lambda spec, *a, **k: None if spec.tables_only else spec.out, "halo bench")
 def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
     """Run (or resume) every cell; writes results.json, results.md and results.png in spec.out."""
     from tqdm import tqdm

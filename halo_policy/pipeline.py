@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from halo_policy import presets
+from halo_policy.data.lock import holds
 
 POLICIES = ("halo", "no_memory")
 
@@ -58,6 +59,7 @@ def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
     return result
 
 
+@holds(lambda spec, *a, **k: spec.out, "halo run")
 def run_job(spec: JobSpec, say=print) -> dict[str, Any]:
     """Run (or resume) the whole job; writes OUT/report.json and OUT/report.png, returns the report."""
     from halo_policy.envs import get_spec, task_ids

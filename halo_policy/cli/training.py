@@ -51,16 +51,18 @@ def _check_eval_out(out: Path) -> None:
 
 
 def _cmd_eval(args) -> None:
+    from halo_policy.data.lock import locked
     from halo_policy.eval.metrics import format_summary as format_eval
     from halo_policy.eval.runner import evaluate
 
     _check_eval_out(Path(args.out))  # before the evaluation: a refused --out would lose it
-    result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                      video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
-                      progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
-                      stress=args.stress, replan=args.replan)
-    print(format_eval(result))
-    _write_json(args.out, result)
+    with locked(Path(args.out).parent, "halo eval"):
+        result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers, seed=args.seed,
+                          video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
+                          progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
+                          stress=args.stress, replan=args.replan)
+        print(format_eval(result))
+        _write_json(args.out, result)
     print(f"written to {args.out}")
 
 

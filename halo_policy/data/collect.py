@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from halo_policy import recipe
 from halo_policy.data.store import DatasetError, DatasetStore, episode_filename
+from halo_policy.data.lock import holds
 from halo_policy.data.video import write_episode_video
 from halo_policy.workers import process_pool
 
@@ -105,6 +106,7 @@ def _guess_one(spec: CollectionSpec, index: int) -> dict[str, Any]:
 
 
 # --- driver -----------------------------------------------------------------------------------
+@holds(lambda spec, *a, **k: spec.out, "halo collect")
 def collect(spec: CollectionSpec, progress: bool = True) -> dict[str, Any]:
     store = DatasetStore(spec.out)
     store.check_compatible(**spec.identity())

@@ -23,17 +23,20 @@ from typing import Any
 import numpy as np
 
 
-# names that become parts of paths (cameras in exports and caches, tasks in output folders, feature keys
-# of imported datasets): letters, digits, '_', '.', '-', not starting with '.', so that a received
-# episode cannot name '../x' or an absolute path
+# names that become parts of paths: cameras (in exports and caches) and feature keys of imported
+# datasets take letters, digits, '_', '.', '-', not starting with '.'; a task id (a source's name when
+# imported, e.g. "robomimic:lift.hdf5") anything but a path separator or a leading '.'. A received
+# episode then cannot name '../x' or an absolute path
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}")
+SAFE_ID = re.compile(r"[^./\\\x00][^/\\\x00]{0,199}")
 
 
-def check_name(value, what: str) -> str:
-    """`value` if it is a safe name (SAFE_NAME), else a ValueError naming `what` and the value."""
-    if not isinstance(value, str) or not SAFE_NAME.fullmatch(value):
-        raise ValueError(f"{what} {value!r} is not a safe name: use letters, digits, '_', '.' and '-' "
-                         "(not first), at most 100 characters")
+def check_name(value, what: str, pattern: re.Pattern = SAFE_NAME) -> str:
+    """`value` if it is a safe name (`pattern`), else a ValueError naming `what` and the value."""
+    if not isinstance(value, str) or not pattern.fullmatch(value):
+        rule = ("use letters, digits, '_', '.' and '-' (not first), at most 100 characters" if pattern is SAFE_NAME
+                else "no '/', '\\' or leading '.', at most 200 characters")
+        raise ValueError(f"{what} {value!r} is not a safe name: {rule}")
     return value
 
 
@@ -71,7 +74,7 @@ class Episode:
 
     def validate(self) -> None:
         """Raise ValueError naming the first field whose shape disagrees with the others."""
-        check_name(self.task, "task")
+        check_name(self.task, "task", SAFE_ID)
         for cam in self.cameras:
             check_name(cam, "camera")
         T, F, C, O = self.num_steps, self.num_frames, len(self.cameras), len(self.object_names)

@@ -35,6 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from halo_policy.data.store import DatasetError, DatasetStore, open_episode, parse_episode_index
+from halo_policy.data.lock import holds
 
 
 
@@ -474,6 +475,7 @@ def build_cache(dataset_dir: str | os.PathLike[str], backbone: FrozenBackbone, b
 # ----------------------------------------------------------------------------- CLI helpers
 
 
+@holds(lambda data_dir, *a, **k: data_dir, "halo encode")
 def encode_dataset(data_dir: str | os.PathLike[str], backbone: FrozenBackbone, batch_size: int = 128,
                    progress: bool = True, *, force: bool = False) -> dict[str, Any]:
     """Build (or reuse) the feature cache of ``data_dir``; returns a JSON-able summary.

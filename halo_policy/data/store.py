@@ -56,7 +56,7 @@ from typing import IO, Any
 import h5py
 import numpy as np
 
-from halo_policy.data.episode import Episode, check_name
+from halo_policy.data.episode import SAFE_ID, SAFE_NAME, Episode, check_name
 from halo_policy.suite import removed_task_error
 
 FORMAT_VERSION = 1
@@ -305,9 +305,10 @@ class EpisodeReader:
             if removed:
                 raise DatasetError(removed)
             self.cameras: list[str] = [str(c) for c in f.attrs["cameras"]]
-            for name, what in [(str(f.attrs["task"]), "task")] + [(c, "camera") for c in self.cameras]:
+            for name, what, pattern in [(str(f.attrs["task"]), "task", SAFE_ID)] + [
+                    (c, "camera", SAFE_NAME) for c in self.cameras]:
                 try:
-                    check_name(name, what)
+                    check_name(name, what, pattern)
                 except ValueError as exc:  # a received episode naming a path
                     raise DatasetError(f"{self.path}: {exc}") from exc
             self.object_names: list[str] = [str(n) for n in f.attrs["object_names"]]

@@ -25,6 +25,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from halo_policy import presets
+from halo_policy.data.lock import holds
 from halo_policy.models.config import check_field_types, drop_removed
 from halo_policy.train import checkpoint as ckpt
 from halo_policy.train.dataset import (binary_action_dims, load_episodes, make_batch, normalization_stats,
@@ -168,6 +169,7 @@ def resume_ignores(saved: dict, spec: TrainSpec) -> list[str]:
     return train + policy
 
 
+@holds(lambda spec: spec.out, "halo train")
 def train(spec: TrainSpec) -> dict:
     from halo_policy.data.feature_cache import build_cache
     from halo_policy.models.policy import HaloPolicy

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from halo_policy.data.store import DatasetError, DatasetStore, open_episode, write_json
+from halo_policy.data.lock import holds
 from halo_policy.vqa.describe import Describer, EpisodeDescription, number_by_place
 from halo_policy.vqa.io import (
     VQAError, VQARecord, dataset_fingerprint, dataset_mismatch, read_header, write_vqa,
@@ -126,6 +127,7 @@ def summarize(records: list[VQARecord]) -> dict[str, Any]:
             "kept_per_episode": round(sum(r.kept for r in records) / max(1, len({r.episode for r in records})), 1)}
 
 
+@holds(lambda spec, *a, **k: Path(spec.out).parent, "halo vqa")
 def generate_vqa(spec: VQASpec, describer: Describer | None = None) -> dict[str, Any]:
     """Run the three stages on ``spec.data``; write ``spec.out`` and the summary JSON; return the summary."""
     start = time.perf_counter()

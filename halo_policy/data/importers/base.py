@@ -24,6 +24,7 @@ import numpy as np
 
 from halo_policy.data.episode import Episode
 from halo_policy.data.store import DatasetError, DatasetStore
+from halo_policy.data.lock import HOLDER, holds
 
 PRESET = "imported"  # the `preset` recorded for imported data
 MEMORY_STRIDE = 8  # the policy's default stride: kept frames must include every multiple of it
@@ -199,6 +200,7 @@ def _make_source(spec: ImportSpec) -> Source:
     raise ValueError(f"--from must be lerobot or robomimic, got {spec.source_format!r}")
 
 
+@holds(lambda spec: spec.out, "halo data import")
 def run_import(spec: ImportSpec) -> dict[str, Any]:
     """Convert ``spec.src`` into a HALO dataset at ``spec.out``; resumable. Returns a summary dict."""
     from tqdm import tqdm
@@ -213,7 +215,7 @@ def run_import(spec: ImportSpec) -> dict[str, Any]:
     task = spec.task or f"{source.format}:{spec.src.resolve().name}"
     identity = source.identity()
     store = DatasetStore(spec.out)
-    if store.directory.exists() and any(store.directory.iterdir()) and not store.manifest_path.exists():
+    if store.directory.exists() and any(p.name != HOLDER for p in store.directory.iterdir()) and not store.manifest_path.exists():
         raise DataImportError(f"{spec.out} exists and is not a HALO dataset (no dataset.json); choose an empty "
                               "or new --out")
     fields = {"source": identity, "image_size": spec.image_size, "frame_every": spec.frame_every,

@@ -1,0 +1,60 @@
+"""One writer per output directory (data/lock.py): a second process on a held directory gets one line
+naming the holder and writes nothing; a killed holder's lock is taken over."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from halo_policy.cli import main
+from halo_policy.data.lock import HOLDER, DirectoryBusy, locked
+
+HOLD = """
+import sys, time
+from halo_policy.data.lock import locked
+with locked(sys.argv[1], "halo collect"):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def _holder(directory: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(directory)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_killed_holders_lock_is_taken_over(tmp_path, capsys):
+    out = tmp_path / "data"
+    proc = _holder(out)
+    try:
+        with pytest.raises(DirectoryBusy, match=rf"{out} is in use by pid {proc.pid} \(halo collect\)"):
+            with locked(out, "halo train"):
+                pass
+        # a real command on the held directory: one line, exit 2, nothing written into it
+        code = main(["collect", "--task", "RetrieveObject-v1", "--episodes", "1", "--out", str(out), "--no-progress"])
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and f"in use by pid {proc.pid}" in err
+        assert sorted(p.name for p in out.iterdir()) == [HOLDER]
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    # kill -9 leaves the holder's note behind, but the kernel has dropped the lock: the next one takes it
+    assert (out / HOLDER).exists()
+    with locked(out, "halo train"):
+        assert f"pid {os.getpid()} (halo train)" in (out / HOLDER).read_text()
+    assert list(out.iterdir()) == []
+
+
+def test_a_lock_leaves_no_folder_where_nothing_was_written(tmp_path):
+    with locked(tmp_path / "new", "halo train"):
+        assert (tmp_path / "new").is_dir()
+    assert not (tmp_path / "new").exists()
+    with locked(tmp_path / "kept", "halo train"):
+        (tmp_path / "kept" / "config.json").write_text("{}")
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == ["config.json"]
