@@ -335,3 +335,21 @@ def test_corrupted_feature_file_is_reported(dataset: Path, backbone: FrozenBackb
     with pytest.raises(CacheError, match=r"features_wrist\.npy"):
         open_cache(dataset, backbone.identity(), SIZE)
     assert build_cache(dataset, backbone, progress=False).features(2, "wrist").shape == (5, 16, 112)  # rebuilt
+
+
+def test_a_damaged_frame_chunk_is_one_line_naming_the_file_and_no_cache_is_left(dataset: Path, capsys) -> None:
+    import h5py
+
+    from halo_policy.cli import main
+
+    path = sorted((dataset / "episodes").glob("*.h5"))[0]
+    with h5py.File(path) as f:
+        cam = list(f["frames"])[0]
+        offset = f[f"frames/{cam}"].id.get_chunk_info(1).byte_offset
+    data = bytearray(path.read_bytes())
+    data[offset + 8: offset + 200] = bytes(b ^ 0xFF for b in data[offset + 8: offset + 200])
+    path.write_bytes(bytes(data))
+    assert main(["encode", "--data", str(dataset), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{path}: frames/{cam}" in err and "damaged chunk" in err
+    assert not any((dataset / "cache").rglob("features_*.npy"))

@@ -372,7 +372,13 @@ def _write_cache(folder: Path, plan: _Plan, backbone: FrozenBackbone, batch_size
                     if ds.shape[0] != entry["num_frames"]:
                         raise CacheError(f"{path}: changed while being encoded ({cam} frame count {ds.shape[0]})")
                     for start in range(0, ds.shape[0], batch_size):  # one chunk read at a time
-                        encoder.add(cam, ds[start:start + batch_size])
+                        try:
+                            frames = ds[start:start + batch_size]
+                        except OSError as exc:  # h5py's decompression error names no file
+                            last = min(start + batch_size, ds.shape[0]) - 1
+                            raise DatasetError(f"{path}: frames/{cam} {start}-{last} unreadable (a damaged chunk: "
+                                               f"{exc}); `halo data validate --deep` lists every damaged episode") from exc
+                        encoder.add(cam, frames)
         encoder.finish()
     for cam, arr in arrays.items():
         assert encoder.rows[cam] == plan.total_frames, (cam, encoder.rows[cam])
