@@ -185,3 +185,29 @@ def test_corrective_demonstrations_miss_first_and_still_succeed(monkeypatch):
     assert corrected.meta["corrections"] == 0.04 and "corrections" not in clean.meta
     with pytest.raises(ValueError, match="--corrections must be in"):
         CollectionSpec("ReturnToContainer-v1", "quick", episodes=1, out="x", corrections=0.5)
+
+
+def test_a_full_disk_is_one_line_keeps_the_finished_episodes_and_the_rerun_resumes(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from halo_policy.data import store as store_mod
+
+    real, calls = store_mod._write_contents, []
+
+    def fills_the_disk(f, episode):  # the second episode's write finds the device full
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", f.filename)
+        real(f, episode)
+
+    monkeypatch.setattr(store_mod, "_write_contents", fills_the_disk)
+    out = tmp_path / "d"
+    argv = ["collect", "--task", "RetrieveObject-v1", "--episodes", "2", "--out", str(out), "--workers", "1",
+            "--frame-every", "8", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no space left on the device writing" in err and "resumes" in err
+    assert [p.name for p in DatasetStore(out).episode_paths()] == ["episode_000000.h5"]
+    monkeypatch.setattr(store_mod, "_write_contents", real)
+    assert main(argv) == 0
+    assert len(DatasetStore(out).episode_paths()) == 2

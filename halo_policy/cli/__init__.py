@@ -6,6 +6,7 @@ commands to the parser; `common` holds what they share."""
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 
 from halo_policy.cli import analysis, data, jobs, training, vqa
@@ -25,6 +26,15 @@ def main(argv: list[str] | None = None) -> int:
         args.fn(args)
     except ValueError as e:  # our clear input errors (DatasetError included): one line, no traceback
         print(f"halo: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # every write is atomic (a temporary file renamed into place): what was finished is kept
+        where = f" writing {e.filename}" if e.filename else ""
+        print(f"halo: error: no space left on the device{where}; free some and rerun the same command: finished "
+              "files are kept and it resumes" + (" (with --resume)" if args.fn is training.cmd_train else ""),
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         again = "rerun it with --resume to continue" if args.fn is training.cmd_train and not args.resume else \
