@@ -65,28 +65,106 @@ def test_early_stopping_and_the_quick_preset_that_never_stops_early(data, tmp_pa
         TrainConfig(max_minutes=-1)
 
 
-def test_resume_continues_exactly(data, tmp_path, monkeypatch):
+@pytest.mark.parametrize("killed", ["after the second checkpoint", "between its weights and its trainer state"])
+def test_resume_continues_exactly(data, tmp_path, monkeypatch, killed):
     import halo_policy.train.loop as loop
 
     run(data, tmp_path / "straight", epochs=4)
-    real_checkpoint, calls = loop._checkpoint, []
+    real_save, calls = ckpt.save_trainer_state, []
 
-    def killed_after_two_epochs(*args, **kwargs):
-        real_checkpoint(*args, **kwargs)
+    def dies_at_the_second_checkpoint(*args, **kwargs):
         calls.append(1)
+        if len(calls) == 2 and killed.startswith("between"):
+            raise KeyboardInterrupt  # last.safetensors holds epoch 2, the trainer state still epoch 1
+        real_save(*args, **kwargs)
         if len(calls) == 2:
-            raise KeyboardInterrupt  # the process dies right after its second checkpoint
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(loop, "_checkpoint", killed_after_two_epochs)
+    monkeypatch.setattr(loop.ckpt, "save_trainer_state", dies_at_the_second_checkpoint)
     with pytest.raises(KeyboardInterrupt):
         run(data, tmp_path / "killed", epochs=4)
-    monkeypatch.setattr(loop, "_checkpoint", real_checkpoint)
+    monkeypatch.setattr(loop.ckpt, "save_trainer_state", real_save)
     result = run(data, tmp_path / "killed", epochs=4, resume=True)
     assert result["epochs"] == 4
     a, b = load_file(tmp_path / "straight" / ckpt.LAST), load_file(tmp_path / "killed" / ckpt.LAST)
     assert a.keys() == b.keys()
     for key in a:
         assert (a[key] == b[key]).all(), key
+
+
+
+def test_resume_after_the_dataset_changed_is_refused(data, tmp_path):
+    import shutil
+
+    changed = tmp_path / "data"
+    shutil.copytree(data, changed)
+    run(changed, tmp_path / "run", epochs=1)
+    episodes = sorted((changed / "episodes").glob("*.h5"))
+    episodes[-1].unlink()  # the last episode is gone: the split would change under the run
+    with pytest.raises(ckpt.CheckpointError, match=r"dataset changed since the run started \(its (train|val) episodes: lost \[3\]"):
+        run(changed, tmp_path / "run", epochs=2, resume=True)
+
+
+TRAIN_IN_A_PROCESS = """
+import json, sys
+from halo_policy.train.loop import TrainSpec, train
+data, out, train_overrides, policy_overrides = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), json.loads(sys.argv[4])
+train(TrainSpec(data=data, out=out, policy="halo", progress=False, train_overrides=train_overrides,
+                policy_overrides=policy_overrides))
+"""
+
+
+def test_kill_9_at_random_points_then_resume_gives_the_uninterrupted_weights_byte_for_byte(data, tmp_path):
+    """A property test: `kill -9` at a random moment of a training process (HALO_KILL_TRIALS trials, 3
+    by default; 20 were run when this test was written), then --resume, or a fresh start where the
+    process died before its first checkpoint. Each trial draws k in 0..epochs-1 and kills the process
+    a random fraction of an epoch after its k-th checkpoint (k = 0: during its start-up), so the kills
+    fall in every epoch and, now and then, inside a checkpoint's writes."""
+    import random
+    import signal
+    import time
+
+    epochs = 6
+
+    def start(out):
+        return subprocess.Popen([sys.executable, "-c", TRAIN_IN_A_PROCESS, str(data), str(out),
+                                 json.dumps(FAST | {"epochs": epochs}), json.dumps(TINY)])
+
+    def watch(proc, out, until=None):  # seconds from now at which each new trainer state appeared
+        t0, seen, times = time.perf_counter(), None, []
+        while proc.poll() is None and (until is None or len(times) < until):
+            try:
+                stamp = (out / ckpt.STATE).stat().st_mtime_ns
+            except FileNotFoundError:
+                stamp = None
+            if stamp is not None and stamp != seen:
+                seen = stamp
+                times.append(time.perf_counter() - t0)
+            time.sleep(0.001)
+        return times
+
+    proc = start(tmp_path / "straight")
+    times = watch(proc, tmp_path / "straight")
+    assert proc.wait() == 0 and len(times) == epochs
+    epoch = (times[-1] - times[0]) / (epochs - 1)
+    want = load_file(tmp_path / "straight" / ckpt.LAST)
+    rng = random.Random(0)
+    for trial in range(int(os.environ.get("HALO_KILL_TRIALS", "3"))):
+        out, k = tmp_path / f"killed{trial}", rng.randrange(epochs)
+        proc = start(out)
+        if k == 0:
+            time.sleep(rng.uniform(0.0, times[0]))
+        else:
+            watch(proc, out, until=k)
+            time.sleep(rng.uniform(0.0, epoch))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        reached = ckpt.load_trainer_state(out / ckpt.STATE)["loop"]["epoch"] if (out / ckpt.STATE).exists() else 0
+        print(f"trial {trial}: killed with {reached} of {epochs} epochs checkpointed")  # pytest -s shows where
+        result = run(data, out, epochs=epochs, resume=(out / ckpt.STATE).exists())
+        assert result["epochs"] == epochs
+        got = load_file(out / ckpt.LAST)
+        assert got.keys() == want.keys() and all(bool((got[n] == want[n]).all()) for n in want), f"trial {trial}"
 
 
 class _RunsCode:

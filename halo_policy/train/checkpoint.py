@@ -3,7 +3,8 @@
     RUN/config.json          {"policy": PolicyConfig, "train": TrainConfig, "data": {...}, "format_version"}
     RUN/model.safetensors    the best weights so far (by validation loss): what `halo eval` loads
     RUN/last.safetensors     the latest weights
-    RUN/trainer_state.pt     optimiser, scheduler, step, epoch, RNG states, early-stopping record
+    RUN/trainer_state.pt     what --resume reads, in one atomic write: the latest weights, optimiser,
+                             scheduler, step, epoch, RNG states, early-stopping record
     RUN/tb/                  TensorBoard logs
 """
 
@@ -72,6 +73,17 @@ def load_weights(path: Path, model: torch.nn.Module) -> None:
     if missing or unexpected:
         raise CheckpointError(f"{path} does not fit this policy: missing {sorted(missing)[:4]}, "
                               f"unexpected {sorted(unexpected)[:4]}")
+
+
+def load_resume_weights(run: Path, trainer_state: dict[str, Any], model: torch.nn.Module) -> None:
+    """The weights a resume continues from: those saved inside the trainer state (the same write as
+    the optimiser's), or `last.safetensors` for runs saved before the state held them."""
+    if "model" not in trainer_state:
+        return load_weights(Path(run) / LAST, model)
+    missing, unexpected = model.load_state_dict(trainer_state["model"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{Path(run) / STATE}: its weights do not fit this policy: missing "
+                              f"{sorted(missing)[:4]}, unexpected {sorted(unexpected)[:4]}")
 
 
 def save_trainer_state(path: Path, state: dict[str, Any]) -> None:

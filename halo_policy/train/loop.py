@@ -231,6 +231,8 @@ def train(spec: TrainSpec) -> dict:
                              augmented_caches=augmented, oracle=policy_cfg.oracle_dim > 0,
                              keyframes=policy_cfg.keyframes_only, memory_input=policy_cfg.memory_input)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+    if spec.resume:  # the run goes on with the episodes it trained and validated on, or not at all
+        _check_split(out, saved["data"], train_eps, val_eps)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
                  "binary_actions": binary_action_dims(episodes)}
@@ -261,7 +263,7 @@ def train(spec: TrainSpec) -> dict:
              "rng": np.random.default_rng([cfg.seed, rank]).bit_generator.state}
     if spec.resume:
         saved_state = ckpt.load_trainer_state(out / ckpt.STATE)
-        ckpt.load_weights(out / ckpt.LAST, model)
+        ckpt.load_resume_weights(out, saved_state, model)
         optimizer.load_state_dict(saved_state["optimizer"])
         scheduler.load_state_dict(saved_state["scheduler"])
         torch.set_rng_state(saved_state["torch_rng"])
@@ -342,7 +344,7 @@ def train(spec: TrainSpec) -> dict:
         sums = [None] * world
         dist.all_gather_object(sums, checksum)
         ranks_equal = all(abs(s - sums[0]) <= 1e-9 * max(1.0, abs(sums[0])) for s in sums)
-    return {"param_checksum": checksum, "ranks_equal": ranks_equal,"epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
+    return {"param_checksum": checksum, "ranks_equal": ranks_equal, "epochs": state["epoch"], "steps": state["step"], "best_val_l1": state["best_val"],
             "best_epoch": state["best_epoch"], "train_seconds": state["train_seconds"], "stop": stop_reason,
             "train_episodes": len(train_eps), "val_episodes": len(val_eps), "world_size": world,
             "params": sum(p.numel() for p in model.parameters())}
@@ -356,9 +358,26 @@ def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
     if rank != 0:
         return
     ckpt.save_weights(out / ckpt.LAST, model)
+    # the weights travel inside the trainer state too: one file, written atomically, holds everything
+    # --resume reads, so a kill between the two writes cannot pair one epoch's weights with another's
+    # optimiser (last.safetensors is the copy `halo eval --weights last` reads)
     ckpt.save_trainer_state(out / ckpt.STATE, {
+        "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
         "torch_rng": torch.get_rng_state(), "loop": dict(state), "rank_rngs": rank_rngs})
+
+
+def _check_split(out: Path, saved_data: dict, train_eps, val_eps) -> None:
+    """Refuse to resume where the dataset's episodes, or their split, differ from the run's start (a
+    changed dataset would silently train on what was validated on)."""
+    now = {"train_episodes": [e.index for e in train_eps], "val_episodes": [e.index for e in val_eps]}
+    for key, episodes in now.items():
+        before = saved_data.get(key)
+        if before is not None and list(before) != episodes:
+            gone, new = sorted(set(before) - set(episodes)), sorted(set(episodes) - set(before))
+            change = "; ".join([f"lost {gone}"] * bool(gone) + [f"gained {new}"] * bool(new)) or "reordered"
+            raise ckpt.CheckpointError(f"cannot resume {out}: the dataset changed since the run started (its "
+                                       f"{key.replace('_', ' ')}: {change}); train a new run, or restore the dataset")
 
 
 def _tensorboard(out: Path):
