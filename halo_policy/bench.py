@@ -76,12 +76,35 @@ class BenchSpec:
             raise ValueError(f"unknown policy(s) {bad}; known: {', '.join(policy_names())}")
         if not self.seeds or not self.policies or not self.conditions:
             raise ValueError("need at least one policy, one seed and one condition")
+        self.check_options()
         bad = sorted(set(self.conditions) - set(CONDITIONS))
         if bad:
             raise ValueError(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
         if self.jobs < 1 or self.eval_episodes < 1 or self.episodes < 2:
             raise ValueError(f"jobs >= 1, eval_episodes >= 1 and episodes >= 2 needed; got {self.jobs}, "
                              f"{self.eval_episodes}, {self.episodes}")
+
+
+    def check_options(self) -> None:
+        """Every cell's policy and training options, and the seeds, checked before any demonstration is
+        collected (else a typo in `halo:k=abc` surfaces after an hour of collecting and training)."""
+        from halo_policy.models.registry import policy_config
+        from halo_policy.stages import parse_policy
+        from halo_policy.train.loop import TRAIN_PRESETS
+
+        bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+        if bad:
+            raise ValueError(f"seeds must be whole numbers >= 0, got {bad}")
+        for spec in self.policies:
+            name, options = parse_policy(spec)
+            try:  # sizes that training reads from the data stand in as 1 and a 4x4 token grid
+                policy_config(name, self.preset, **({"feature_dim": 1, "n_tokens": 16} | self.policy_overrides | options))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"policy {spec!r}: {e}") from None
+        try:
+            replace(TRAIN_PRESETS[self.preset], **self.train_overrides)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"training option: {e}") from None
 
 
 def run_label(policy: str) -> str:

@@ -86,6 +86,15 @@ def test_bad_bench_arguments_are_named():
         BenchSpec(out="x", conditions=["windy"])
     with pytest.raises(ValueError, match="key=value|KEY=VALUE"):
         parse_policy("halo:k")
+    # options and seeds are checked before any demonstration is collected
+    with pytest.raises(ValueError, match=r"policy 'halo:k=abc': PolicyConfig\.k must be a whole number"):
+        BenchSpec(out="x", policies=["halo:k=abc"])
+    with pytest.raises(ValueError, match=r"policy 'halo:kk=4'.*kk"):
+        BenchSpec(out="x", policies=["halo:kk=4"])
+    with pytest.raises(ValueError, match=r"training option: .*epochs"):
+        BenchSpec(out="x", train_overrides={"epochs": "many"})
+    with pytest.raises(ValueError, match=r"seeds must be whole numbers >= 0, got \[-1\]"):
+        BenchSpec(out="x", seeds=[-1])
     assert parse_policy("halo:k=4,window=12") == ("halo", {"k": 4, "window": 12})
     quick = BenchSpec(out="x")
     assert quick.jobs == 2 and quick.train_minutes == 10.0 and len(quick.tasks) == 5

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -326,6 +327,15 @@ def test_eval_out_that_is_a_directory_or_another_file_is_refused_before_evaluati
         assert len(err.splitlines()) == 1 and needle in err
     assert config.read_bytes() == before
 
+
+
+def test_a_run_naming_an_unknown_policy_is_refused(stand_in_run):
+    config = stand_in_run / "config.json"
+    saved = json.loads(config.read_text())
+    saved["policy"]["policy"] = "foo"
+    config.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=r"config\.json: unknown policy 'foo' \(known: halo, "):
+        evaluate(stand_in_run, episodes=1, progress=False)
 
 def test_other_task_refused(stand_in_run):
     with pytest.raises(ValueError, match="RetrieveObject-v1.*HeatStove-v1"):

@@ -353,3 +353,11 @@ def test_a_damaged_frame_chunk_is_one_line_naming_the_file_and_no_cache_is_left(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"{path}: frames/{cam}" in err and "damaged chunk" in err
     assert not any((dataset / "cache").rglob("features_*.npy"))
+
+
+def test_a_missing_weights_file_is_one_line(dataset: Path, tmp_path: Path, capsys) -> None:
+    from halo_policy.cli import main
+
+    assert main(["encode", "--data", str(dataset), "--weights", str(tmp_path / "gone.pth"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gone.pth does not exist" in err

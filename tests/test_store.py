@@ -350,6 +350,15 @@ def test_corrupted_chunk_found_by_deep_check(tmp_path: Path) -> None:
         reader.load()
 
 
+
+def test_a_nan_action_is_found_by_the_deep_check_as_training_would_refuse_it(tmp_path: Path) -> None:
+    ep = make_episode()
+    ep.actions[3, 1] = np.nan
+    path = write_episode(tmp_path, 0, ep)
+    assert not [p for p in validate_dataset(tmp_path) if p.severity == "error"]  # shapes are fine
+    deep = [p for p in validate_dataset(tmp_path, check_data=True) if p.severity == "error"]
+    assert [(p.path, p.issue) for p in deep] == [(path, "actions holds NaN or infinite values")]
+
 def test_datasets_made_with_a_removed_v0_task_are_refused_naming_the_v1_id(tmp_path: Path) -> None:
     path = write_episode(tmp_path / "ep", 0, make_episode(task="StoreNObjects-v0"))
     with pytest.raises(DatasetError, match=r"StoreNObjects-v0.*suite v0.*StoreNObjects-v1") as e:

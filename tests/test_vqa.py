@@ -211,6 +211,24 @@ def test_question_file_from_another_dataset_is_refused(datasets, offline_runs, c
     assert path.read_bytes() == before
 
 
+
+@pytest.mark.parametrize("field, value, needle", [("answer", None, "field 'answer' must be text, got None"),
+                                                  ("episode", 999, "episode 999 is not in"),
+                                                  ("episode", "0", "field 'episode' must be a whole number")])
+def test_a_record_with_a_wrong_field_or_an_unknown_episode_is_one_line_naming_its_line(datasets, offline_runs,
+                                                                                      tmp_path, field, value, needle):
+    import gzip
+
+    path, _ = offline_runs["RetrieveObject-v1"]
+    lines = gzip.open(path, "rt").read().splitlines()
+    record = json.loads(lines[5])
+    record[field] = value
+    lines[5] = json.dumps(record)
+    bad = tmp_path / "q.jsonl"
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(VQAError, match=rf"q\.jsonl: bad record at line 6: {re.escape(needle)}"):
+        load_vqa(bad, datasets / "RetrieveObject-v1", kept_only=False)
+
 def test_zero_questions_per_episode_is_refused_not_taken_for_the_default(datasets, tmp_path, capsys):
     out = tmp_path / "q.jsonl.gz"
     rc = main(["vqa", "--data", str(datasets / "RetrieveObject-v1"), "--out", str(out), "--questions-per-episode", "0"])

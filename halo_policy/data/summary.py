@@ -186,9 +186,12 @@ def _check_reader(ep: EpisodeReader, manifest: dict[str, Any], check_data: bool)
                                                             "object_pixels", "cue_visible"]
         for name in names:
             try:
-                ep.read(name)
+                values = ep.read(name)
             except DatasetError as exc:
                 out.append(Problem(path, str(exc).removeprefix(f"{path}: ")))
+                continue
+            if values.dtype.kind == "f" and not np.all(np.isfinite(values)):  # training refuses these
+                out.append(Problem(path, f"{name} holds NaN or infinite values"))
     return out
 
 

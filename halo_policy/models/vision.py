@@ -190,7 +190,7 @@ def file_hash(path: str | Path, length: int = 8) -> str:
 def _weights_file(weights: str | Path) -> Path:
     path = Path(weights).expanduser()
     if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} does not exist")
+        raise ValueError(f"weights file {path} does not exist (--weights)")
     if not path.name.endswith(_WEIGHT_SUFFIXES):
         raise ValueError(f"weights file {path}: unknown format, expected one of {', '.join(_WEIGHT_SUFFIXES)}")
     return path

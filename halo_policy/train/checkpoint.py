@@ -108,12 +108,17 @@ def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | 
     from halo_policy.models.config import PolicyConfig
     from halo_policy.models.policy import HaloPolicy
 
+    from halo_policy.models.registry import policy_names
+
     run = Path(run)
     config = read_config(run)
     try:
         policy_cfg = PolicyConfig.from_saved(config["policy"])
     except ValueError as e:
         raise CheckpointError(f"{run / CONFIG}: {e}") from None
+    if policy_cfg.policy not in policy_names():  # evaluation and analysis read the policy's recipe by name
+        raise CheckpointError(f"{run / CONFIG}: unknown policy {policy_cfg.policy!r} (known: "
+                              f"{', '.join(policy_names())}); saved by another version?")
     if expect_policy is not None and policy_cfg.policy != expect_policy:
         raise CheckpointError(f"{run} holds a {policy_cfg.policy!r} policy, not {expect_policy!r}")
     policy = HaloPolicy(policy_cfg)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from halo_policy.data.store import DatasetError, DatasetStore, atomic_writer, open_episode
+from halo_policy.data.store import DatasetError, DatasetStore, atomic_writer, open_episode, parse_episode_index
 
 FILE_KIND = "halo-vqa"
 FILE_VERSION = 1
@@ -54,7 +54,19 @@ class VQARecord:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> VQARecord:
+        """A record from its JSON object; a TypeError names the first field of the wrong type."""
+        if not isinstance(d, dict):
+            raise TypeError(f"a record must be a JSON object, got {type(d).__name__}")
+        for name, kinds, what in RECORD_TYPES:
+            if name in d and (not isinstance(d[name], kinds) or (kinds is int and isinstance(d[name], bool))):
+                raise TypeError(f"field {name!r} must be {what}, got {d[name]!r}")
         return cls(**d)
+
+
+# the fields whose type the loader checks: training tokenises the text and indexes episodes by them
+RECORD_TYPES = (("episode", int, "a whole number"), ("query_frame", int, "a whole number"),
+                ("query_step", int, "a whole number"), ("family", str, "text"), ("question", str, "text"),
+                ("answer", str, "text"), ("kept", bool, "true or false"))
 
 
 @dataclass
@@ -148,14 +160,17 @@ def load_vqa(file: str | os.PathLike[str], data_dir: str | os.PathLike[str], kep
     why = dataset_mismatch(header, data_dir)
     if why:
         raise VQAError(f"{path}: {why}; regenerate it with `halo vqa --data {data_dir} --out {path}`")
+    episodes = {parse_episode_index(p) for p in DatasetStore(data_dir).episode_paths()}
     records, n = [], 1
     try:
         with _open_text(path) as fh:
             next(fh)
             for n, line in enumerate(fh, start=2):
                 rec = VQARecord.from_dict(json.loads(line))
+                if rec.episode not in episodes:  # would be dropped unseen by training
+                    raise TypeError(f"episode {rec.episode} is not in {data_dir}")
                 if rec.kept or not kept_only:
                     records.append(rec)
     except (OSError, EOFError, json.JSONDecodeError, TypeError) as exc:
-        raise VQAError(f"{path}: unreadable record near line {n}: {exc}") from exc
+        raise VQAError(f"{path}: bad record at line {n}: {exc}") from exc
     return VQAData(header=header, records=records, path=path)
