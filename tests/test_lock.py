@@ -58,3 +58,14 @@ def test_a_lock_leaves_no_folder_where_nothing_was_written(tmp_path):
     with locked(tmp_path / "kept", "halo train"):
         (tmp_path / "kept" / "config.json").write_text("{}")
     assert [p.name for p in (tmp_path / "kept").iterdir()] == ["config.json"]
+
+
+@pytest.mark.parametrize("argv", [["collect", "--task", "RetrieveObject-v1", "--episodes", "1", "--no-progress"],
+                                  ["data", "import", "--from", "lerobot", "SRC"]])
+def test_out_at_an_existing_file_is_one_line_and_the_file_is_kept(tmp_path, capsys, argv):
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    argv = [str(tmp_path) if a == "SRC" else a for a in argv] + ["--out", str(file)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{file} is a file, not a directory" in err and file.read_text() == "mine"
