@@ -19,6 +19,7 @@ retrieval ablations) and OUT/results.png (success per task and policy with 95% i
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 
 from halo_policy import presets
 from halo_policy.workers import process_pool
-from halo_policy.data.lock import holds
+from halo_policy.data.lock import holds, waiting
 
 DEFAULT_POLICIES = ("halo", "halo_no_vqa", "standard_transformer", "no_memory", "oracle")
 # Table III: retrieval in place of top-k, and HALO with other options (NAME:key=value)
@@ -53,6 +54,7 @@ class BenchSpec:
     workers: int = 2  # collection workers
     progress: bool = True
     tables_only: bool = False  # write the tables of the cells done so far; collect, train and evaluate nothing
+    shard: str | None = None  # "I/N": run only the I-th of N disjoint shares of the cells (1-based)
     train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
 
@@ -77,6 +79,10 @@ class BenchSpec:
         if not self.seeds or not self.policies or not self.conditions:
             raise ValueError("need at least one policy, one seed and one condition")
         self.check_options()
+        if self.shard is not None:
+            i, _, n = str(self.shard).partition("/")
+            if not (i.isdigit() and n.isdigit() and 1 <= int(i) <= int(n)):
+                raise ValueError(f"shard must be I/N with 1 <= I <= N, e.g. 2/4; got {self.shard!r}")
         bad = sorted(set(self.conditions) - set(CONDITIONS))
         if bad:
             raise ValueError(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
@@ -125,7 +131,18 @@ def _splits(spec: BenchSpec) -> dict[str, dict[str, str]]:
     return splits
 
 
-def _cells(spec: BenchSpec, prepared: dict) -> list:
+def _cell_keys(spec: BenchSpec) -> list[tuple]:
+    """(split, evaluations, task, policy, seed) of every cell, in table order; with `shard` I/N, the
+    I-th of N contiguous shares (contiguous: neighbouring cells share a task's data)."""
+    keys = [(split, evaluations, t, p, s) for split, evaluations in _splits(spec).items() for t in spec.tasks
+            for p in spec.policies for s in spec.seeds]
+    if spec.shard is None or spec.tables_only:
+        return keys
+    i, n = (int(x) for x in str(spec.shard).split("/"))
+    return keys[(i - 1) * len(keys) // n: i * len(keys) // n]
+
+
+def _cells(spec: BenchSpec, keys: list[tuple], prepared: dict) -> list:
     from halo_policy.stages import Cell
 
     return [Cell(task=t, policy=p, seed=s, data=prepared[(t, split)].data,
@@ -133,8 +150,18 @@ def _cells(spec: BenchSpec, prepared: dict) -> list:
                  preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
                  questions=prepared[(t, split)].questions, workers=1, progress=False,
                  train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides, evaluations=evaluations)
-            for split, evaluations in _splits(spec).items() for t in spec.tasks for p in spec.policies
-            for s in spec.seeds]
+            for split, evaluations, t, p, s in keys]
+
+
+def _lock_dir(spec: BenchSpec) -> Path | None:
+    """What a bench holds: its output directory, or with a shard only that shard's share of it (shards
+    run side by side on one directory); nothing for --tables-only, which writes only the tables."""
+    if spec.tables_only:
+        return None
+    if spec.shard is None:
+        return spec.out
+    i, n = str(spec.shard).split("/")
+    return spec.out / f".shard-{i}-of-{n}"
 
 
 def _done(cell) -> bool:
@@ -170,7 +197,7 @@ def _run_cell(cell) -> list[dict[str, Any]]:
                  "error": f"{type(e).__name__}: {e}"} for c in cell.evaluations]
 
 
-@holds(lambda spec, *a, **k: None if spec.tables_only else spec.out, "halo bench")
+@holds(lambda spec, *a, **k: _lock_dir(spec), "halo bench")
 def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
     """Run (or resume) every cell; writes results.json, results.md and results.png in spec.out."""
     from tqdm import tqdm
@@ -180,17 +207,21 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
 
     started = time.perf_counter()
     with_vqa = any(parse_policy(p)[0] in VQA_POLICIES for p in spec.policies)
+    keys = _cell_keys(spec)
+    needed = list(dict.fromkeys((t, split) for split, _, t, _, _ in keys))  # the tasks these cells train on
     if spec.tables_only:  # a done cell reads its saved results back and needs no data
         from types import SimpleNamespace
 
-        prepared = {(t, split): SimpleNamespace(data=None, questions=None) for split in _splits(spec) for t in spec.tasks}
+        prepared = {k: SimpleNamespace(data=None, questions=None) for k in needed}
     else:
-        prepared = {(t, split): prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers,
-                                             vqa=with_vqa, progress=spec.progress, say=say,
-                                             augment_copies=spec.train_overrides.get("augment_copies", 2),
-                                             spurious=SPURIOUS_P if split == "spurious" else 0.0)
-                    for split in _splits(spec) for t in spec.tasks}
-    cells = _cells(spec, prepared)
+        # shards that share a task wait for each other's collection instead of refusing it
+        with waiting() if spec.shard else contextlib.nullcontext():
+            prepared = {(t, split): prepare_task(spec.out, t, spec.preset, spec.episodes, workers=spec.workers,
+                                                 vqa=with_vqa, progress=spec.progress, say=say,
+                                                 augment_copies=spec.train_overrides.get("augment_copies", 2),
+                                                 spurious=SPURIOUS_P if split == "spurious" else 0.0)
+                        for t, split in needed}
+    cells = _cells(spec, keys, prepared)
     done = [c for c in cells if _done(c)]
     todo = [] if spec.tables_only else [c for c in cells if c not in done]
     if spec.tables_only:
@@ -239,10 +270,12 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
                "conditions": spec.conditions,
                "episodes": spec.episodes, "eval_episodes": spec.eval_episodes, "train_minutes": spec.train_minutes,
                "wall_minutes": None if spec.tables_only else (time.perf_counter() - started) / 60,
-               "cells": len(cells), "cells_done": len(records), "records": ordered}
-    write_json(spec.out / "results.json", results)
-    (spec.out / "results.md").write_text(format_tables(results))
-    plot_results(results, spec.out / "results.png")
+               "cells": len(cells), "cells_done": len(records), "shard": spec.shard, "records": ordered}
+    # a shard's tables hold its own cells, beside the others' (`--tables-only` writes the whole table)
+    stem = "results" if spec.shard is None else "results.shard-{}-of-{}".format(*str(spec.shard).split("/"))
+    write_json(spec.out / f"{stem}.json", results)
+    (spec.out / f"{stem}.md").write_text(format_tables(results))
+    plot_results(results, spec.out / f"{stem}.png")
     return results
 
 

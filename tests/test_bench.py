@@ -18,14 +18,15 @@ TASK = "RetrieveObject-v1"
 
 
 def test_bench_cells_tables_failure_and_resume(tmp_path):
-    spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["halo", "no_memory", "window", "halo:k=2", "halo:bogus=1"],
+    spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["halo", "no_memory", "window", "halo:k=2", "halo:proprio_dim=5"],
                      seeds=[1], episodes=3, eval_episodes=1, jobs=2, workers=1, progress=False,
                      train_minutes=0, train_overrides=FAST, policy_overrides=TINY)
     said = []
     results = run_bench(spec, say=said.append)
     records = {r["policy"]: r for r in results["records"]}
     assert set(records) == set(spec.policies)
-    assert "unknown policy option" in records["halo:bogus=1"]["error"]  # recorded; the others ran
+    # a cell that fails in training (a proprioception size the data does not have): recorded, the others ran
+    assert "error" in records["halo:proprio_dim=5"]
     for p in ("halo", "no_memory", "window", "halo:k=2"):
         r = records[p]
         assert 0 <= r["success_rate"] <= 1 and r["episodes"] == 1 and r["seed"] == 1
@@ -40,7 +41,7 @@ def test_bench_cells_tables_failure_and_resume(tmp_path):
     assert "Table I" in md and "Table III" in md and "RetrieveObject (spatial)" in md and "Failed cells" in md
     assert md == format_tables(json.loads((tmp_path / "results.json").read_text()))
     assert f"| halo:k=2 | {records['halo:k=2']['epochs']} |" in md.split("## Epochs trained per cell")[1]
-    assert "| halo:bogus=1 | n/a |" in md  # the failed cell trained nothing
+    assert "| halo:proprio_dim=5 | n/a |" in md  # the failed cell trained nothing
     assert (tmp_path / "results.png").stat().st_size > 1000
     assert any("to run, 2 at a time" in s for s in said)
     assert sorted(s.split("]")[0] for s in said if "min left" in s) == [f"[{i}/5" for i in range(1, 6)]  # a line a cell
@@ -99,3 +100,17 @@ def test_bad_bench_arguments_are_named():
     quick = BenchSpec(out="x")
     assert quick.jobs == 2 and quick.train_minutes == 10.0 and len(quick.tasks) == 5
     assert estimate_minutes(quick, 25) == pytest.approx(13 * (10 + 50 * 2 / 60))
+
+
+def test_shards_run_disjoint_cells_and_tables_only_joins_them(tmp_path):
+    spec = BenchSpec(out=tmp_path, tasks=[TASK], policies=["no_memory", "window", "strided"], seeds=[1], episodes=3,
+                     eval_episodes=1, jobs=1, workers=1, progress=False, train_minutes=0, train_overrides=FAST,
+                     policy_overrides=TINY)
+    ran = [[r["policy"] for r in run_bench(replace(spec, shard=f"{i}/2"), say=lambda s: None)["records"]]
+           for i in (1, 2)]
+    assert ran == [["no_memory"], ["window", "strided"]]  # disjoint, together every cell
+    assert (tmp_path / "results.shard-1-of-2.json").is_file() and not (tmp_path / "results.json").exists()
+    joined = run_bench(replace(spec, tables_only=True), say=lambda s: None)
+    assert joined["cells_done"] == 3 and [r["policy"] for r in joined["records"]] == spec.policies
+    with pytest.raises(ValueError, match="shard must be I/N"):
+        replace(spec, shard="3/2")

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -19,12 +20,13 @@ import sys, time
 from halo_policy.data.lock import locked
 with locked(sys.argv[1], "halo collect"):
     print("held", flush=True)
-    time.sleep(600)
+    time.sleep(float(sys.argv[2]))
 """
 
 
-def _holder(directory: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(directory)], stdout=subprocess.PIPE, text=True)
+def _holder(directory: Path, seconds: float = 600) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(directory), str(seconds)], stdout=subprocess.PIPE,
+                            text=True)
     assert proc.stdout.readline().strip() == "held"
     return proc
 
@@ -69,3 +71,16 @@ def test_out_at_an_existing_file_is_one_line_and_the_file_is_kept(tmp_path, caps
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"{file} is a file, not a directory" in err and file.read_text() == "mine"
+
+
+def test_within_waiting_a_held_directory_is_waited_for(tmp_path, capsys):
+    from halo_policy.data.lock import waiting
+
+    out = tmp_path / "data"
+    proc = _holder(out, seconds=1.0)
+    t0 = time.perf_counter()
+    with waiting(), locked(out, "halo bench"):  # bench shards sharing a task's data
+        assert time.perf_counter() - t0 > 0.5  # it waited for the holder to let go
+        assert f"pid {os.getpid()} (halo bench)" in (out / HOLDER).read_text()
+    proc.wait()
+    assert f"waiting for {out}, in use by pid {proc.pid}" in capsys.readouterr().err

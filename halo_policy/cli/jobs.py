@@ -30,11 +30,14 @@ def _cmd_bench(args) -> None:
                      conditions=args.conditions,
                      episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
                      jobs=args.jobs, workers=args.workers, progress=not args.no_progress,
-                     tables_only=args.tables_only, train_overrides={"epochs": args.epochs} if args.epochs else {})
+                     tables_only=args.tables_only, shard=args.shard,
+                     train_overrides={"epochs": args.epochs} if args.epochs else {})
     results = run_bench(spec)
     print()
     print(format_tables(results))
-    print(f"written to {spec.out / 'results.json'}, results.md and results.png")
+    stem = "results" if spec.shard is None else "results.shard-{}-of-{}".format(*spec.shard.split("/"))
+    print(f"written to {spec.out / stem}.json, .md and .png"
+          + ("; `halo bench --tables-only` with the same options writes the whole table" if spec.shard else ""))
 
 
 def add_commands(sub) -> None:
@@ -72,5 +75,8 @@ def add_commands(sub) -> None:
     b.add_argument("--tables-only", action="store_true",
                    help="write results.json/md/png from the cells done so far (a bench still running, or "
                         "stopped); collect, train and evaluate nothing")
+    b.add_argument("--shard", metavar="I/N", default=None,
+                   help="run only the I-th of N disjoint shares of the cells (a Slurm array task, a second "
+                        "machine on the same --out); then --tables-only writes the whole table")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(fn=_cmd_bench)
