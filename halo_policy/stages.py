@@ -133,7 +133,7 @@ def train_and_evaluate(cell: Cell, say=print) -> list[dict[str, Any]]:
         say(f"[{cell.task}] train {cell.policy} (seed {cell.seed})")
         overrides = {"max_minutes": cell.train_minutes} | cell.train_overrides
         summary = train(TrainSpec(data=cell.data, out=run_dir, policy=name, preset=cell.preset,
-                                  resume=(run_dir / ckpt.STATE).exists(), progress=cell.progress,
+                                  resume=ckpt.trainer_state_path(run_dir) is not None, progress=cell.progress,
                                   train_overrides=overrides | {"seed": cell.seed},
                                   policy_overrides=cell.policy_overrides | options,
                                   vqa=cell.questions if name in VQA_POLICIES else None))

@@ -183,18 +183,50 @@ def test_a_crafted_or_truncated_trainer_state_is_refused_and_runs_nothing(data, 
     import torch
 
     run(data, tmp_path / "run", epochs=1)
+    # this version writes no pickle: tensors in a safetensors file, the rest as JSON in its header
     state = tmp_path / "run" / ckpt.STATE
-    marker = tmp_path / "ran"
-    torch.save({"loop": _RunsCode(marker)}, state)
+    assert state.read_bytes()[8:9] == b"{" and not (tmp_path / "run" / ckpt.LEGACY_STATE).exists()
+    # a run saved before that: its pickle is read with weights_only, so crafted code does not run
+    state.unlink()
+    legacy, marker = tmp_path / "run" / ckpt.LEGACY_STATE, tmp_path / "ran"
+    torch.save({"loop": _RunsCode(marker)}, legacy)
     with pytest.raises(ckpt.CheckpointError, match="trainer_state.pt is not a trainer state"):
         run(data, tmp_path / "run", epochs=1, resume=True)
     assert not marker.exists()
-    good = tmp_path / "good.pt"
+    legacy.unlink()
     run(data, tmp_path / "other", epochs=1)
-    good.write_bytes((tmp_path / "other" / ckpt.STATE).read_bytes())
-    state.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
-    with pytest.raises(ckpt.CheckpointError, match="cannot resume: .*trainer_state.pt"):
+    good = (tmp_path / "other" / ckpt.STATE).read_bytes()
+    state.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ckpt.CheckpointError, match="cannot resume: .*trainer_state.safetensors is not a trainer state"):
         run(data, tmp_path / "run", epochs=1, resume=True)
+
+
+def test_a_run_saved_by_the_previous_version_resumes_exactly(data, tmp_path, monkeypatch):
+    """Runs saved before 2026-12-24 hold trainer_state.pt (a weights-only pickle, without the weights):
+    --resume reads it with last.safetensors, and continues as an uninterrupted run."""
+    import torch
+
+    import halo_policy.train.loop as loop
+
+    run(data, tmp_path / "straight", epochs=2)
+    real_save = ckpt.save_trainer_state
+
+    def then_killed(*args, **kwargs):
+        real_save(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop.ckpt, "save_trainer_state", then_killed)
+    with pytest.raises(KeyboardInterrupt):
+        run(data, tmp_path / "old", epochs=2)  # stopped after its first epoch
+    monkeypatch.setattr(loop.ckpt, "save_trainer_state", real_save)
+    state = ckpt.load_trainer_state(tmp_path / "old" / ckpt.STATE)
+    del state["model"]
+    torch.save(state, tmp_path / "old" / ckpt.LEGACY_STATE)
+    (tmp_path / "old" / ckpt.STATE).unlink()
+    assert run(data, tmp_path / "old", epochs=2, resume=True)["epochs"] == 2
+    a, b = load_file(tmp_path / "straight" / ckpt.LAST), load_file(tmp_path / "old" / ckpt.LAST)
+    assert all(bool((a[n] == b[n]).all()) for n in a)
+    assert not (tmp_path / "old" / ckpt.LEGACY_STATE).exists()  # replaced by this version's state
 
 
 def test_a_run_stopped_by_its_time_budget_resumes_with_a_larger_one(data, tmp_path):

@@ -3,8 +3,9 @@
     RUN/config.json          {"policy": PolicyConfig, "train": TrainConfig, "data": {...}, "format_version"}
     RUN/model.safetensors    the best weights so far (by validation loss): what `halo eval` loads
     RUN/last.safetensors     the latest weights
-    RUN/trainer_state.pt     what --resume reads, in one atomic write: the latest weights, optimiser,
-                             scheduler, step, epoch, RNG states, early-stopping record
+    RUN/trainer_state.safetensors  what --resume reads, in one atomic write and without pickle: the
+                             latest weights, optimiser, scheduler, step, epoch, RNG states and the
+                             early-stopping record (tensors as safetensors, the rest as JSON in its header)
     RUN/tb/                  TensorBoard logs
 """
 
@@ -21,7 +22,8 @@ from safetensors.torch import load_file, save_file
 from halo_policy.suite import removed_task_error
 
 FORMAT_VERSION = 1
-CONFIG, BEST, LAST, STATE = "config.json", "model.safetensors", "last.safetensors", "trainer_state.pt"
+CONFIG, BEST, LAST, STATE = "config.json", "model.safetensors", "last.safetensors", "trainer_state.safetensors"
+LEGACY_STATE = "trainer_state.pt"  # runs saved before 2026-12-24: a torch.save file, read with weights_only
 
 
 class CheckpointError(ValueError):
@@ -86,21 +88,73 @@ def load_resume_weights(run: Path, trainer_state: dict[str, Any], model: torch.n
                               f"{sorted(missing)[:4]}, unexpected {sorted(unexpected)[:4]}")
 
 
+def _pack(obj, tensors: dict[str, torch.Tensor]):
+    """`obj` as JSON-able data, its tensors moved into `tensors` under numbered names. Dicts keep their
+    key types (the optimiser's state is keyed by ints), tuples stay tuples."""
+    if isinstance(obj, torch.Tensor):
+        name = f"t{len(tensors)}"
+        tensors[name] = obj.detach().cpu().contiguous()
+        return {"__tensor__": name}
+    if isinstance(obj, dict):
+        return {"__dict__": [[_pack(k, tensors), _pack(v, tensors)] for k, v in obj.items()]}
+    if isinstance(obj, tuple):
+        return {"__tuple__": [_pack(v, tensors) for v in obj]}
+    if isinstance(obj, list):
+        return [_pack(v, tensors) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"a trainer state holds only tensors, containers, numbers and text; got {type(obj).__name__}")
+
+
+def _unpack(obj, tensors: dict[str, torch.Tensor]):
+    if isinstance(obj, list):
+        return [_unpack(v, tensors) for v in obj]
+    if isinstance(obj, dict):
+        if "__tensor__" in obj:
+            return tensors[obj["__tensor__"]]
+        if "__tuple__" in obj:
+            return tuple(_unpack(v, tensors) for v in obj["__tuple__"])
+        return {_unpack(k, tensors): _unpack(v, tensors) for k, v in obj["__dict__"]}
+    return obj
+
+
 def save_trainer_state(path: Path, state: dict[str, Any]) -> None:
-    _atomic(path, lambda p: torch.save(state, p))
+    tensors: dict[str, torch.Tensor] = {}
+    structure = json.dumps(_pack(state, tensors))
+    _atomic(path, lambda p: save_file(tensors, str(p), metadata={"halo_trainer_state": structure}))
+
+
+def trainer_state_path(run: Path) -> Path | None:
+    """The run's trainer state (this version's, else a legacy one), or None."""
+    for name in (STATE, LEGACY_STATE):
+        if (Path(run) / name).is_file():
+            return Path(run) / name
+    return None
 
 
 def load_trainer_state(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"cannot resume: {path} is missing")
-    # weights_only: the unpickler builds tensors, containers and numbers only, so a crafted file in a
-    # received run directory cannot run code on `--resume` (nor can `halo bench` or `halo run`, which resume)
+    if path.name == LEGACY_STATE:
+        # weights_only: the unpickler builds tensors, containers and numbers only, so a crafted file in a
+        # received run directory cannot run code on `--resume` (nor can `halo bench` or `halo run`, which resume)
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # UnpicklingError for a forbidden global, RuntimeError/EOFError when truncated
+            reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise CheckpointError(f"cannot resume: {path} is not a trainer state written by `halo train` "
+                                  f"(refused to load it: {reason})") from None
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # UnpicklingError for a forbidden global, RuntimeError/EOFError when truncated
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            structure = (f.metadata() or {})["halo_trainer_state"]
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        return _unpack(json.loads(structure), tensors)
+    except Exception as e:  # a damaged header, missing tensors or metadata: safetensors raises several types
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(f"cannot resume: {path} is not a trainer state written by `halo train` "
-                              f"(refused to load it: {reason})") from None
+                              f"({reason})") from None
 
 
 def load_policy(run: str | os.PathLike, which: str = BEST, expect_policy: str | None = None):

@@ -201,7 +201,7 @@ def train(spec: TrainSpec) -> dict:
         if saved["data"]["dir"] != str(Path(spec.data).resolve()):
             raise ValueError(f"--resume: {out} was trained on {saved['data']['dir']}, not {spec.data}")
     else:
-        if (out / ckpt.STATE).exists():
+        if ckpt.trainer_state_path(out) is not None:
             raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         base = TRAIN_PRESETS[spec.preset]
         cfg = TrainConfig(**(asdict(base) | spec.train_overrides))
@@ -262,7 +262,10 @@ def train(spec: TrainSpec) -> dict:
     state = {"epoch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "train_seconds": 0.0,
              "rng": np.random.default_rng([cfg.seed, rank]).bit_generator.state}
     if spec.resume:
-        saved_state = ckpt.load_trainer_state(out / ckpt.STATE)
+        state_path = ckpt.trainer_state_path(out)
+        if state_path is None:
+            raise ckpt.CheckpointError(f"cannot resume: {out / ckpt.STATE} is missing")
+        saved_state = ckpt.load_trainer_state(state_path)
         ckpt.load_resume_weights(out, saved_state, model)
         optimizer.load_state_dict(saved_state["optimizer"])
         scheduler.load_state_dict(saved_state["scheduler"])
@@ -365,6 +368,7 @@ def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
         "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
         "torch_rng": torch.get_rng_state(), "loop": dict(state), "rank_rngs": rank_rngs})
+    (out / ckpt.LEGACY_STATE).unlink(missing_ok=True)  # a run resumed from an older version's state
 
 
 def _check_split(out: Path, saved_data: dict, train_eps, val_eps) -> None:
