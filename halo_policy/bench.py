@@ -174,10 +174,16 @@ def _done(cell) -> bool:
     return True
 
 
+# a cell's training minutes at its preset's epochs, where no time budget caps them (measured on 2 cores,
+# two cells at a time, 300 epochs: 7-15 minutes, mean 10; presets.py BENCH)
+TRAIN_MINUTES_AT_THE_EPOCHS = {"quick": 10.0}
+
+
 def estimate_minutes(spec: BenchSpec, todo: int) -> float:
-    """Minutes the cells still to run should take: training budget plus evaluation, `jobs` at a time
-    (an upper bound where cells reach their epoch cap first)."""
-    per_cell = (spec.train_minutes or 20.0) + spec.eval_episodes * EVAL_SECONDS_PER_EPISODE / 60
+    """Minutes the cells still to run should take: training (the budget, or the measured time of the
+    preset's epochs) plus evaluation, `jobs` at a time."""
+    train = spec.train_minutes or TRAIN_MINUTES_AT_THE_EPOCHS.get(spec.preset, 20.0)
+    per_cell = train + spec.eval_episodes * EVAL_SECONDS_PER_EPISODE / 60
     return per_cell * -(-todo // spec.jobs)
 
 

@@ -29,10 +29,14 @@ JOB = {
     "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50},
 }
 
-# `halo bench`: demonstrations per task, training minutes per cell, evaluation episodes, cells at a
-# time. quick: 25 cells (5 tasks x 5 policies) in under 3 hours on 2 cores, i.e. ~10 training minutes each
+# `halo bench`: demonstrations per task, training minutes per cell (0: no limit, the quick TRAIN preset's
+# 300 epochs decide), evaluation episodes, cells at a time. A wall-clock budget made a cell's epochs
+# depend on the machine's load: at 10 minutes, beside another cell and a test suite, halo trained 54
+# of 300 epochs and reached 0.00 on RetrieveObject-v1 (0.50 at 300). Measured 2026-12-24 on 2 cores:
+# 300-epoch cells train in 7-15 minutes two at a time, so the 25 quick cells take about 2.5 hours
+# (docs/experiments/2026-12-24-bench-v1-four-tasks.md)
 BENCH = {
-    "quick": {"episodes": 50, "train_minutes": 10.0, "eval_episodes": 50, "jobs": 2},
+    "quick": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 2},
     "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 1},
 }
 

@@ -98,8 +98,8 @@ def test_bad_bench_arguments_are_named():
         BenchSpec(out="x", seeds=[-1])
     assert parse_policy("halo:k=4,window=12") == ("halo", {"k": 4, "window": 12})
     quick = BenchSpec(out="x")
-    assert quick.jobs == 2 and quick.train_minutes == 10.0 and len(quick.tasks) == 5
-    assert estimate_minutes(quick, 25) == pytest.approx(13 * (10 + 50 * 2 / 60))
+    assert quick.jobs == 2 and quick.train_minutes == 0.0 and len(quick.tasks) == 5  # the 300 epochs decide
+    assert estimate_minutes(quick, 25) == pytest.approx(13 * (10 + 50 * 2 / 60))  # measured training minutes
 
 
 def test_shards_run_disjoint_cells_and_tables_only_joins_them(tmp_path):

@@ -66,7 +66,7 @@ def add_commands(sub) -> None:
                    help="comma-separated from clean, spurious, stressed (docs/conditions.md; default clean)")
     b.add_argument("--episodes", type=int, default=None, help="demonstrations per task (default 50)")
     b.add_argument("--train-minutes", type=float, default=None,
-                   help="per cell (quick: 10; paper: no limit); with --epochs, 0 trains the epochs whatever the time")
+                   help="per cell (default: no limit, the preset's epochs decide; quick trains 300)")
     b.add_argument("--epochs", type=int, default=None,
                    help="epochs per cell: equal updates for every policy, whatever the machine's load")
     b.add_argument("--eval-episodes", type=int, default=None, help="per cell (default 50)")

@@ -190,7 +190,8 @@ def _check_reader(ep: EpisodeReader, manifest: dict[str, Any], check_data: bool)
             except DatasetError as exc:
                 out.append(Problem(path, str(exc).removeprefix(f"{path}: ")))
                 continue
-            if values.dtype.kind == "f" and not np.all(np.isfinite(values)):  # training refuses these
+            # training refuses these (imported data may leave the gripper or object positions NaN: unknown)
+            if name in ("proprio", "actions") and not np.all(np.isfinite(values)):
                 out.append(Problem(path, f"{name} holds NaN or infinite values"))
     return out
 
