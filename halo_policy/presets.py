@@ -34,7 +34,7 @@ JOB = {
 # depend on the machine's load: at 10 minutes, beside another cell and a test suite, halo trained 54
 # of 300 epochs and reached 0.00 on RetrieveObject-v1 (0.50 at 300). Measured 2026-12-24 on 2 cores:
 # 300-epoch cells train in 7-15 minutes two at a time, so the 25 quick cells take about 2.5 hours
-# (docs/experiments/2026-12-24-bench-v1-four-tasks.md)
+# (docs/experiments/2026-12-24-bench-v1.md)
 BENCH = {
     "quick": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 2},
     "paper": {"episodes": 50, "train_minutes": 0.0, "eval_episodes": 50, "jobs": 1},

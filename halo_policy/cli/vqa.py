@@ -80,7 +80,8 @@ def add_commands(sub) -> None:
     q.add_argument("--audit-only", nargs="+", default=None, metavar="FILE",
                    help="audit existing question files of --data instead of generating")
     q.add_argument("--perception", default=None, metavar="openai|MODULE:CLASS",
-                   help="stage 1 plug-in for data without annotations (imported): a vision model or your detector")
+                   help="stage 1 plug-in for data without annotations (imported): a vision model or your detector "
+                        "(MODULE:CLASS or FILE.py:CLASS imports and runs that code: name only code you trust)")
     q.add_argument("--perception-option", action="append", metavar="KEY=VALUE",
                    help="constructor option of the perception plug-in (repeatable)")
     q.add_argument("--no-progress", action="store_true", help="openai: no bar over the requests")
