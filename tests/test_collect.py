@@ -211,3 +211,15 @@ def test_a_full_disk_is_one_line_keeps_the_finished_episodes_and_the_rerun_resum
     monkeypatch.setattr(store_mod, "_write_contents", real)
     assert main(argv) == 0
     assert len(DatasetStore(out).episode_paths()) == 2
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback(dataset):  # dataset: (directory, summary)
+    """`halo data info DIR | head -c 10`: the pipe closes before the table is written."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "halo_policy.cli", "data", "info", str(dataset[0])],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the command prints
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 141 and "Traceback" not in err and "BrokenPipe" not in err, err

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import sys
 
 from halo_policy.cli import analysis, data, jobs, training, vqa
@@ -27,6 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # our clear input errors (DatasetError included): one line, no traceback
         print(f"halo: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `halo data info | head`: the reader left; stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's flush must not fail again
+        return 141  # what a shell reports for a command ended by SIGPIPE
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
