@@ -343,6 +343,12 @@ def test_vqa_cotraining_run_and_answer_evaluation(data, questions, tmp_path, sch
     assert config["policy"]["answer_vocab"] > 1 and config["vqa"] == str(questions.resolve())
     policy, _ = ckpt.load_policy(out)
     assert policy.text_head is not None and int(policy.answer_ids[1]) >= 0
+    from halo_policy.models.text import encode_text
+    from halo_policy.vqa import load_vqa
+
+    trained = set(config["data"]["train_episodes"])  # the vocabulary is the training answers' tokens alone
+    tokens = {i for r in load_vqa(questions, data).records if r.episode in trained for i in encode_text(r.answer, 10_000)}
+    assert policy.answer_ids.tolist()[1:] == sorted(tokens)
     scores = evaluate_vqa(out, progress=False)
     assert scores["episodes"] == config["data"]["val_episodes"] and scores["pairs"] > 0
     assert set(scores["families"]) <= {"counting", "location", "events", "time_frame", "relation"}

@@ -50,14 +50,20 @@ def vqa_pick(episode, frame: int, question_ids, answer_ids, question: str) -> VQ
 
 def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: int) -> tuple[AnswerVocabulary, int]:
     """Fill `episodes[i].vqa` from the question file. Returns the answer vocabulary and the decoder
-    length that holds the longest answer plus its end token (the text head is sized by the file).
+    length that holds the longest answer plus its end token, both from the training episodes' answers.
     Raises a ValueError (naming the file) for a file made from another dataset, one with no pair
     for any training episode, or a pair whose frame is outside its episode."""
     from halo_policy.vqa.io import load_vqa
 
     data = load_vqa(vqa_file, data_dir)
-    vocab = AnswerVocabulary.from_answers({r.answer for r in data.records})
-    answers = {a: vocab.encode(a, 10_000) for a in {r.answer for r in data.records}}
+    # the vocabulary and the decoder length from the training episodes' answers alone: a validation
+    # answer must not shape what the head can say (`halo eval-vqa` scores held-out answers as text)
+    train_ids = {e.index for e in train_episodes}
+    trained = {r.answer for r in data.records if r.episode in train_ids}
+    if not trained:
+        raise ValueError(f"{vqa_file}: no kept question for any training episode of {data_dir}")
+    vocab = AnswerVocabulary.from_answers(trained)
+    answers = {a: vocab.encode(a, 10_000) for a in trained}
     answer_tokens = max(len(ids) for ids in answers.values())
     by_episode = data.by_episode()
     questions: dict[str, np.ndarray] = {}
@@ -67,6 +73,8 @@ def attach_vqa(vqa_file, data_dir, episodes, train_episodes, max_text_tokens: in
             if not 0 <= r.query_frame < len(e.frame_steps):
                 raise ValueError(f"{vqa_file}: episode {e.index} has {len(e.frame_steps)} frames, a pair asks at "
                                  f"frame {r.query_frame}")
+            if r.answer not in answers:  # a validation episode's answer: it is never trained on
+                continue
             if r.question not in questions:
                 questions[r.question] = np.asarray(encode_text(r.question, max_text_tokens) or [0], np.int64)
             e.vqa.append(vqa_pick(e, r.query_frame, questions[r.question], answers[r.answer], r.question))
