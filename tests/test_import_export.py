@@ -203,6 +203,8 @@ def test_lerobot_truncated_video_and_missing_key(tmp_path):
     with pytest.raises(DataImportError, match="48x64.*--image-size"):
         run_import(ImportSpec("lerobot", src, tmp_path / "out3", progress=False))
     assert no_episodes(tmp_path / "out3")
+    # the retry the error suggests, into the same --out, is not refused by what the refusal left
+    assert run_import(ImportSpec("lerobot", src, tmp_path / "out3", image_size=48, progress=False))["episodes"] > 0
 
 
 def test_lerobot_feature_key_that_would_become_a_path_is_refused(tmp_path):

@@ -239,17 +239,23 @@ def run_import(spec: ImportSpec) -> dict[str, Any]:
     written, frames_in, shape = 0, 0, None
     bar = tqdm(total=len(names), desc=f"import {source.format}", unit="ep", disable=not spec.progress)
     bar.update(len(done & set(range(len(names)))))
-    for i, name in enumerate(names):
-        if i in done:
-            continue
-        where = f"{spec.src}: {name}"
-        ep = to_episode(source.load(name), spec, task, i, source.fps, where)
-        store.write_episode(i, ep)
-        written += 1
-        frames_in += ep.num_steps * len(ep.cameras)
-        shape = (ep.proprio.shape[1], ep.actions.shape[1], ep.cameras, ep.frames[ep.cameras[0]].shape[1])
-        bar.update()
-    bar.close()
+    try:
+        for i, name in enumerate(names):
+            if i in done:
+                continue
+            where = f"{spec.src}: {name}"
+            ep = to_episode(source.load(name), spec, task, i, source.fps, where)
+            store.write_episode(i, ep)
+            written += 1
+            frames_in += ep.num_steps * len(ep.cameras)
+            shape = (ep.proprio.shape[1], ep.actions.shape[1], ep.cameras, ep.frames[ep.cameras[0]].shape[1])
+            bar.update()
+    except BaseException:
+        if not written and not done and not manifest:  # refused before its first episode: the retry the
+            store.manifest_path.unlink(missing_ok=True)  # error suggests (e.g. --image-size) must not be refused
+        raise
+    finally:
+        bar.close()
     if shape is None:  # everything was already there: read the dims from the first episode
         with store.open_episode(0) as ep:
             shape = (ep.array("proprio").shape[1], ep.array("actions").shape[1], ep.cameras,
