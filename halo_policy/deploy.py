@@ -95,9 +95,10 @@ class HaloPolicy:
         self.stride, self.action_dim, self.proprio_dim = c.stride, c.action_dim, c.proprio_dim
         data = run_config.get("data") or {}
         self.image_size = int(data.get("image_size", 64))
-        manifest = self._manifest()
-        self.fps = float(manifest.get("fps", 10.0))  # the rate the data was recorded at: call select_action at it
-        self.instruction = config.instruction or self._data_instruction()
+        # the rate the data was recorded at (call select_action at it) and its instruction: saved in the
+        # run; runs saved before they were read them from the training dataset, if it is still there
+        self.fps = float(data["fps"]) if data.get("fps") else float(self._manifest().get("fps", 10.0))
+        self.instruction = config.instruction or data.get("instruction") or self._data_instruction()
         for name, have in (("proprio_dim", self.proprio_dim), ("action_dim", self.action_dim)):
             want = getattr(config, name)
             if want is not None and want != have:

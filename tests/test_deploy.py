@@ -7,7 +7,9 @@ with only the deploy config changed (camera and state keys, dimensions, image si
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import h5py
@@ -88,6 +90,22 @@ def test_select_action_drives_a_foreign_env(run_dir):
     again = drive(policy)  # reset() clears memory and queue: the same episode gives the same actions
     np.testing.assert_array_equal(actions, again)
     assert len(policy.latencies_ms) == 3
+
+
+def test_a_run_copied_without_its_dataset_keeps_its_rate_and_instruction(run_dir, tmp_path):
+    import shutil
+
+    copy = tmp_path / "elsewhere" / "run"
+    shutil.copytree(run_dir, copy)
+    data = json.loads((copy / "config.json").read_text())["data"]
+    data_dir = Path(data["dir"])
+    hidden = data_dir.with_name("data-moved")
+    data_dir.rename(hidden)  # the training dataset is gone from where the run says it was
+    try:
+        policy = HaloPolicy.from_pretrained(copy, CONFIG)
+        assert policy.fps == 50.0 and policy.instruction == "reach the red target"
+    finally:
+        hidden.rename(data_dir)
 
 
 def test_deploy_equals_the_closed_loop_agent(run_dir):

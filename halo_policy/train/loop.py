@@ -285,6 +285,8 @@ def train(spec: TrainSpec) -> dict:
                      "preset": manifest.get("preset"), "image_size": image_size,
                      # the query offsets the policy saw in training: `halo eval --replan` checks it
                      "frame_every": manifest.get("frame_every"),
+                     # what a deployment needs without the dataset beside the run (deploy.py)
+                     "fps": float(manifest.get("fps", 10.0)), "instruction": _first_instruction(spec.data),
                      "backbone": {"name": spec.backbone, "weights": spec.backbone_weights,
                                   "identity": cache.identity},
                      "train_seeds": [int(manifest.get("seed", 0)),
@@ -369,6 +371,17 @@ def _checkpoint(out, model, optimizer, scheduler, state, rank, world) -> None:
         "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
         "torch_rng": torch.get_rng_state(), "loop": dict(state), "rank_rngs": rank_rngs})
     (out / ckpt.LEGACY_STATE).unlink(missing_ok=True)  # a run resumed from an older version's state
+
+
+def _first_instruction(data) -> str | None:
+    """The instruction of the dataset's first episode (what a deployment says to the policy)."""
+    from halo_policy.data.store import DatasetStore, open_episode
+
+    paths = DatasetStore(data).episode_paths()
+    if not paths:
+        return None
+    with open_episode(paths[0]) as ep:
+        return ep.instruction
 
 
 def _check_split(out: Path, saved_data: dict, train_eps, val_eps) -> None:
