@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from halo_policy.cli import main
-from halo_policy.data import DatasetStore, read_episode, validate_dataset
+from halo_policy.data import DatasetError, DatasetStore, read_episode, validate_dataset
+from halo_policy.data.export_lerobot import export_lerobot
 from halo_policy.data.importers import DataImportError, ImportSpec, run_import
 from lerobot_format import LeRobotReader, write_lerobot
 
@@ -238,7 +239,11 @@ def test_export_lerobot_read_back_independently(recorded, tmp_path):
     out = tmp_path / "lerobot"
     assert main(["data", "export", "--to", "lerobot", str(recorded), "--out", str(out), "--no-progress"]) == 0
     r = LeRobotReader(out)
-    assert r.info["codebase_version"] == "v3.0" and r.info["fps"] == 10.0 and r.info["total_episodes"] == 2
+    assert r.info["codebase_version"] == "v3.0" and r.info["fps"] == 10 and isinstance(r.info["fps"], int)
+    assert r.info["total_episodes"] == 2 and r.info["robot_type"] == "halo_sim_gripper"
+    assert r.info["features"]["action"]["names"] == ["delta_x", "delta_y", "delta_z", "gripper"]
+    assert len(r.info["features"]["observation.state"]["names"]) == 8
+    assert not any(k.startswith("observation.") for k in ("image_is_fresh", "success") if k in r.info["features"])
     assert set(r.video_keys) == {"observation.images.agentview", "observation.images.wrist"}
     assert r.info["total_frames"] == len(r) and {"mean", "std", "min", "max", "count"} <= set(r.stats["action"])
     rows_by_ep: dict[int, list[dict]] = {}
@@ -259,7 +264,8 @@ def test_export_lerobot_read_back_independently(recorded, tmp_path):
             want = ep.frames[cam][: len(steps)].astype(int)
             err = np.abs(got - want).mean(axis=(1, 2, 3))
             assert err.max() < 6, err
-            assert [x["observation.image_is_fresh"] for x in rows].count(True) == len(steps)
+            assert [x["image_is_fresh"] for x in rows].count(True) == len(steps)
+        assert all(x["success"] for x in rows)
     # VQA pairs as per-frame language rows
     import pyarrow.parquet as pq
 
@@ -275,6 +281,27 @@ def test_export_lerobot_read_back_independently(recorded, tmp_path):
     back = run_import(ImportSpec("lerobot", out, tmp_path / "back", progress=False))
     assert back["episodes"] == 2 and back["cameras"] == ["agentview", "wrist"]
 
+
+
+def test_export_keeps_successful_episodes_renumbered_unless_told(recorded, tmp_path):
+    import shutil
+
+    import h5py
+
+    data = tmp_path / "data"
+    shutil.copytree(recorded, data, ignore=shutil.ignore_patterns("cache", "vqa.jsonl.gz*"))
+    with h5py.File(data / "episodes" / "episode_000000.h5", "r+") as f:
+        f.attrs["success"] = False  # a failed expert episode, which training skips
+    shutil.copy(data / "episodes" / "episode_000001.h5", data / "episodes" / "episode_000003.h5")  # a gap at 2
+    ok = export_lerobot(data, tmp_path / "ok", progress=False)
+    r = LeRobotReader(tmp_path / "ok")
+    assert ok["episodes"] == 2 and sorted(e["episode_index"] for e in r.episodes.values()) == [0, 1]
+    assert all(row["success"] for row in r.data)
+    every = export_lerobot(data, tmp_path / "all", progress=False, include_failed=True)
+    r = LeRobotReader(tmp_path / "all")
+    assert every["episodes"] == 3 and [row["success"] for row in r.data if row["frame_index"] == 0] == [False, True, True]
+    with pytest.raises(DatasetError, match="integer rate: pass --fps"):
+        export_lerobot(data, tmp_path / "odd", fps=7.5, progress=False)
 
 # ----------------------------------------------------------------------------- VQA on imported data
 

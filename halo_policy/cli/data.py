@@ -97,7 +97,7 @@ def _cmd_data_export(args) -> None:
 
     _require_dataset(args.dir)
     s = export_lerobot(args.dir, args.out, vqa=args.vqa, fps=args.fps, crf=args.crf, progress=not args.no_progress,
-                       vqa_all=args.vqa_all)
+                       vqa_all=args.vqa_all, include_failed=args.include_failed, robot_type=args.robot_type)
     print(f"LeRobotDataset v3 at {s['out']}: {s['episodes']} episodes, {s['frames']} frames at {s['fps']:g} fps, "
           f"videos {', '.join(s['cameras'])}, {s['vqa_pairs']} VQA rows, {s['bytes'] / 2**20:.1f} MiB "
           f"in {s['seconds']:.1f} s")
@@ -171,6 +171,10 @@ def add_commands(sub) -> None:
     ex.add_argument("--out", required=True, help="output directory (must not exist)")
     ex.add_argument("--vqa", default=None, help="question file of this dataset (default: DIR/vqa.jsonl.gz if present)")
     ex.add_argument("--vqa-all", action="store_true", help="also export the pairs the judge filtered out")
+    ex.add_argument("--include-failed", action="store_true",
+                    help="also export the failed episodes (flagged in the success column); default: successful only")
+    ex.add_argument("--robot-type", default=None, help="info.json robot_type (default: the source's, or "
+                                                       "halo_sim_gripper for our simulator's recordings)")
     ex.add_argument("--fps", type=float, default=None, help="default: dataset.json fps, else 10 (our tasks)")
     ex.add_argument("--crf", type=int, default=18, help="H.264 quality (0 lossless luma, 18 default, 23 smaller)")
     ex.add_argument("--no-progress", action="store_true")

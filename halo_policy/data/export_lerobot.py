@@ -13,7 +13,7 @@ every episode row names its chunk/file)::
 
 Rows are control steps. Our datasets keep frames every ``frame_every`` steps (8 for collected
 demonstrations); between two frames a row's image is the latest frame, which is what our envs return
-between renders, and ``observation.image_is_fresh`` marks the rows whose frame is new. The whole
+between renders, and ``image_is_fresh`` marks the rows whose frame is new. The whole
 directory is built beside ``OUT`` and renamed into place at the end: it is never half-written.
 """
 
@@ -37,6 +37,12 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 VQA_PATH = "vqa/chunk-000/file-000.parquet"
 DEFAULT_FPS = 10.0  # our tasks' control rate
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+
+
+# our simulator's recordings (envs/base.py): a gripper on three slide joints, 10 Hz delta-xyz control
+SIM_ROBOT_TYPE = "halo_sim_gripper"
+SIM_STATE_NAMES = ["hand_x", "hand_y", "hand_z", "hand_vx", "hand_vy", "hand_vz", "finger_gap", "gripper_command"]
+SIM_ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
 
 
 def image_key(camera: str) -> str:
@@ -108,7 +114,7 @@ class _ImageStats:
                 "count": [int(frames)]}
 
 
-def _vqa_rows(vqa_file: Path, data_dir: Path, offsets: dict[int, tuple[int, int]], fps: float,
+def _vqa_rows(vqa_file: Path, data_dir: Path, offsets: dict[int, tuple[int, int, int]], fps: float,
               kept_only: bool) -> list[dict[str, Any]]:
     from halo_policy.vqa.io import load_vqa
 
@@ -117,9 +123,9 @@ def _vqa_rows(vqa_file: Path, data_dir: Path, offsets: dict[int, tuple[int, int]
     for r in data.records:
         if r.episode not in offsets:
             continue
-        start, length = offsets[r.episode]
+        episode, start, length = offsets[r.episode]
         frame = min(int(r.query_step), length - 1)
-        rows.append({"index": start + frame, "episode_index": int(r.episode), "frame_index": frame,
+        rows.append({"index": start + frame, "episode_index": episode, "frame_index": frame,
                      "timestamp": float(frame / fps), "query_step": int(r.query_step), "camera": r.camera,
                      "family": r.family, "question": r.question, "answer": r.answer, "answer_type": r.answer_type,
                      "score": r.score, "kept": bool(r.kept)})
@@ -127,11 +133,15 @@ def _vqa_rows(vqa_file: Path, data_dir: Path, offsets: dict[int, tuple[int, int]
 
 
 def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str = "libx264", crf: int = 18,
-                   robot_type: str | None = None, progress: bool = True, vqa_all: bool = False) -> dict[str, Any]:
+                   robot_type: str | None = None, progress: bool = True, vqa_all: bool = False,
+                   include_failed: bool = False) -> dict[str, Any]:
     """Write ``data_dir`` as a LeRobotDataset v3 at ``out`` (which must not exist or be empty).
 
-    ``vqa``: a question file of this dataset (default ``data_dir/vqa.jsonl.gz`` when present); its kept
-    pairs (all with ``vqa_all``) become ``vqa/chunk-000/file-000.parquet``. Returns a summary dict."""
+    Only successful episodes by default (training skips the failed ones; a LeRobot user would train on
+    them): ``include_failed`` keeps them, flagged in the ``success`` column. The exported episodes are
+    numbered 0..n-1 in order, whatever gaps the source has. ``vqa``: a question file of this dataset
+    (default ``data_dir/vqa.jsonl.gz`` when present); its kept pairs (all with ``vqa_all``) of the
+    exported episodes become ``vqa/chunk-000/file-000.parquet``. Returns a summary dict."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -147,6 +157,10 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
         raise DatasetError(f"{out} already exists; remove it or choose another output directory")
     manifest = store.read_manifest()
     fps = float(fps or manifest.get("fps") or DEFAULT_FPS)
+    if abs(fps - round(fps)) > 1e-6 or round(fps) < 1:  # LeRobot's info.json holds an integer rate
+        raise DatasetError(f"{data_dir} records at {fps:g} fps; LeRobot datasets need an integer rate: pass --fps N "
+                           "(the frames are then timed at N per second)")
+    fps = int(round(fps))
     if vqa is None and (data_dir / "vqa.jsonl.gz").is_file():
         vqa = data_dir / "vqa.jsonl.gz"
 
@@ -161,7 +175,8 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
         writers = {cam: _VideoWriter(tmp / VIDEO_PATH.format(video_key=image_key(cam), chunk_index=0, file_index=0),
                                      fps, sizes[cam], codec, crf) for cam in cameras}
         tasks: dict[str, int] = {}
-        columns: dict[str, list] = {k: [] for k in ("observation.state", "action", "observation.image_is_fresh",
+        # our own columns stay outside `observation.*`: LeRobot makes every observation key a policy input
+        columns: dict[str, list] = {k: [] for k in ("observation.state", "action", "image_is_fresh", "success",
                                                     "timestamp", "frame_index", "episode_index", "index",
                                                     "task_index")}
         episodes, offsets = [], {}
@@ -169,7 +184,9 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
         total = 0
         for path in tqdm(paths, desc="export lerobot", unit="ep", disable=not progress):
             with open_episode(path) as ep:
-                index = int(parse_episode_index(path))
+                if not ep.success and not include_failed:
+                    continue
+                source_index, index = int(parse_episode_index(path)), len(episodes)
                 if list(ep.cameras) != cameras:
                     raise DatasetError(f"{path}: cameras {ep.cameras} differ from the first episode's {cameras}")
                 proprio, actions = ep.read("proprio"), ep.read("actions")
@@ -190,7 +207,8 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
                     img_stats[cam].add(frames[held])
                 columns["observation.state"] += list(proprio.astype(np.float32))
                 columns["action"] += list(actions.astype(np.float32))
-                columns["observation.image_is_fresh"] += fresh.tolist()
+                columns["image_is_fresh"] += fresh.tolist()
+                columns["success"] += [bool(ep.success)] * T
                 columns["timestamp"] += (np.arange(T) / fps).astype(np.float32).tolist()
                 columns["frame_index"] += list(range(T))
                 columns["episode_index"] += [index] * T
@@ -208,17 +226,21 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
                     for stat, value in _stats(values).items():
                         row[f"stats/{name}/{stat}"] = value
                 episodes.append(row)
-                offsets[index] = (total, T)
+                offsets[source_index] = (index, total, T)
                 total += T
         for w in writers.values():
             w.close()
+        if not episodes:
+            raise DatasetError(f"{data_dir}: no successful episode to export (pass --include-failed to export "
+                               "the failed ones)")
 
         state = np.stack(columns["observation.state"])
         action = np.stack(columns["action"])
         table = pa.table({
             "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.ravel(), pa.float32()), P),
             "action": pa.FixedSizeListArray.from_arrays(pa.array(action.ravel(), pa.float32()), A),
-            "observation.image_is_fresh": pa.array(columns["observation.image_is_fresh"], pa.bool_()),
+            "image_is_fresh": pa.array(columns["image_is_fresh"], pa.bool_()),
+            "success": pa.array(columns["success"], pa.bool_()),
             "timestamp": pa.array(columns["timestamp"], pa.float32()),
             "frame_index": pa.array(columns["frame_index"], pa.int64()),
             "episode_index": pa.array(columns["episode_index"], pa.int64()),
@@ -239,9 +261,13 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
         features = {image_key(cam): {"dtype": "video", "shape": [*sizes[cam], 3],
                                      "names": ["height", "width", "channels"], "info": video_info[cam]}
                     for cam in cameras}
-        features |= {"observation.state": {"dtype": "float32", "shape": [P], "names": None},
-                     "action": {"dtype": "float32", "shape": [A], "names": None},
-                     "observation.image_is_fresh": scalar("bool"),
+        # recorded in our simulator (an import names its source), with its proprio and action layout
+        ours = "source" not in manifest and (P, A) == (len(SIM_STATE_NAMES), len(SIM_ACTION_NAMES))
+        features |= {"observation.state": {"dtype": "float32", "shape": [P],
+                                           "names": SIM_STATE_NAMES if ours else [f"state_{i}" for i in range(P)]},
+                     "action": {"dtype": "float32", "shape": [A],
+                                "names": SIM_ACTION_NAMES if ours else [f"action_{i}" for i in range(A)]},
+                     "image_is_fresh": scalar("bool"), "success": scalar("bool"),
                      "timestamp": scalar("float32"), "frame_index": scalar("int64"),
                      "episode_index": scalar("int64"), "index": scalar("int64"), "task_index": scalar("int64")}
         stats = {"observation.state": _stats(state), "action": _stats(action)}
@@ -259,7 +285,9 @@ def export_lerobot(data_dir, out, vqa=None, fps: float | None = None, codec: str
                                 ("answer_type", pa.string()), ("score", pa.int64()), ("kept", pa.bool_())])
             pq.write_table(pa.Table.from_pylist(vqa_rows, schema=schema), tmp / VQA_PATH)
 
-        info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type or manifest.get("task"),
+        source_robot = (manifest.get("source") or {}).get("robot_type")  # an imported dataset's own
+        info = {"codebase_version": CODEBASE_VERSION,
+                "robot_type": robot_type or source_robot or (SIM_ROBOT_TYPE if ours else "unknown"),
                 "total_episodes": len(episodes), "total_frames": total, "total_tasks": len(tasks),
                 "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": fps,
                 "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
