@@ -36,6 +36,38 @@ def test_gym_make_with_the_module_prefix_needs_no_import_first():
     assert out.stdout.strip() == "['agentview', 'proprio', 'wrist']"
 
 
+VECTOR_ENVS = """
+import sys, gymnasium as gym, numpy as np
+
+def main(context):
+    env = gym.make("halo_policy.envs:RetrieveObject-v1")
+    env.reset(seed=0)  # this process renders: its GL context would be inherited by a forked worker
+    vec = gym.vector.AsyncVectorEnv([lambda: gym.make("halo_policy.envs:RetrieveObject-v1")] * 2, context=context)
+    obs, _ = vec.reset(seed=[1, 2])
+    vec.step(np.zeros((2, 4), np.float32))
+    vec.close()
+    print(obs["agentview"].shape)
+
+if __name__ == "__main__":
+    main(sys.argv[1])
+"""
+
+
+@pytest.mark.parametrize("context", ["spawn", "fork"])
+def test_vector_envs_run_with_spawn_and_a_fork_after_rendering_is_a_clear_error(tmp_path, context):
+    """A worker forked from a process that had rendered inherits its GL context and used to hang; now it
+    says to use spawn, which works."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "vector.py"
+    script.write_text(VECTOR_ENVS)
+    out = subprocess.run([sys.executable, str(script), context], capture_output=True, text=True, timeout=300)
+    if context == "spawn":
+        assert out.returncode == 0 and out.stdout.strip() == "(2, 64, 64, 3)", out.stderr
+    else:
+        assert out.returncode != 0 and "start workers with spawn" in out.stderr
+
 @pytest.fixture(scope="module")
 def episodes():
     """Two recorded expert episodes per task on the same seed, shared by the checks below."""

@@ -9,6 +9,7 @@ Control runs at 10 Hz: one `step` applies a delta-xyz + gripper action, then 25 
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
@@ -133,6 +134,19 @@ class Task(ABC):
     # --- helpers for subclasses ----------------------------------------------------------------
     def event(self, name: str) -> None:
         self.events.append(Event(name, self.env.step_count))
+
+
+# whether this process has made a GL context for rendering, and whether its parent had when it forked
+# it: a forked child inherits the parent's EGL state, and a renderer it makes then hangs
+_RENDERED = {"value": False}
+_RENDERED_BEFORE_FORK = {"value": False}
+
+
+def _after_fork_in_child() -> None:
+    _RENDERED_BEFORE_FORK["value"] = _RENDERED["value"]
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 class HaloEnv(gym.Env):
@@ -319,7 +333,13 @@ class HaloEnv(gym.Env):
     @property
     def renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
+            if _RENDERED_BEFORE_FORK["value"]:
+                raise RuntimeError(
+                    "this process was forked from one that had rendered with MuJoCo's GL context, which a "
+                    "forked child cannot use (it hangs); start workers with spawn, e.g. "
+                    "gym.vector.AsyncVectorEnv(fns, context='spawn') under `if __name__ == '__main__':`")
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            _RENDERED["value"] = True
             self._scene_option = mujoco.MjvOption()
         return self._renderer
 
