@@ -378,3 +378,25 @@ def test_a_run_trained_on_a_removed_v0_task_is_refused_naming_the_v1_id(tmp_path
     (tmp_path / ckpt.CONFIG).write_text(json.dumps({"data": {"task": "RetrieveObject-v0"}, "policy": {}}))
     with pytest.raises(ckpt.CheckpointError, match=r"RetrieveObject-v0.*RetrieveObject-v1"):
         ckpt.read_config(tmp_path)
+
+
+def test_device_is_chosen_clearly_and_cuda_trains_in_bf16_where_present(data, tmp_path, capsys):
+    import torch
+
+    from halo_policy.cli import main
+    from halo_policy.train.loop import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="--device must be auto, cpu, cuda or cuda:N, got 'gpu'"):
+        resolve_device("gpu")
+    if not torch.cuda.is_available():
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "r"), "--device", "cuda", "--epochs", "1",
+                     "--no-progress"])
+        assert code == 2 and "no CUDA device here" in capsys.readouterr().err
+        pytest.skip("no CUDA device: the GPU half of this test runs where one is")
+    result = train(TrainSpec(data=data, out=tmp_path / "gpu", progress=False, device="cuda",
+                             train_overrides=FAST | {"epochs": 2}, policy_overrides=TINY))
+    assert result["epochs"] == 2 and result["best_val_l1"] < 5.0
+    policy, _ = ckpt.load_policy(tmp_path / "gpu")  # weights saved on the CPU
+    assert next(policy.parameters()).device.type == "cpu"

@@ -25,7 +25,7 @@ def cmd_train(args) -> None:
     spec = TrainSpec(data=Path(args.data), out=Path(args.out), policy=args.policy, preset=args.preset,
                      backbone=args.backbone, backbone_weights=args.weights, resume=args.resume,
                      progress=not args.no_progress, train_overrides=overrides, policy_overrides=policy_overrides,
-                     vqa=None if args.vqa is None else Path(args.vqa))
+                     vqa=None if args.vqa is None else Path(args.vqa), device=args.device)
     result = train(spec)
     if dist_info()[0] == 0:
         _print_table(("run", "policy", "epochs", "steps", "best val l1", "best epoch", "minutes", "stop"),
@@ -104,6 +104,9 @@ def add_commands(sub) -> None:
                    help="questions per episode in a batch, next to its action queries (default 8)")
     t.add_argument("--vqa-schedule", choices=("cotrain", "pretrain"),
                    help="cotrain (mixed batches, default) or pretrain: VQA alone first, then imitation")
+    t.add_argument("--device", default="auto",
+                   help="auto (a CUDA GPU when present, bf16 autocast), cpu, cuda or cuda:N; under torchrun "
+                        "each rank takes cuda:LOCAL_RANK")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=cmd_train)
 

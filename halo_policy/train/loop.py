@@ -101,6 +101,28 @@ class TrainSpec:
     train_overrides: dict = field(default_factory=dict)
     policy_overrides: dict = field(default_factory=dict)
     vqa: Path | None = None  # question file from `halo vqa` (co-training)
+    device: str = "auto"  # auto (CUDA when present), cpu, cuda or cuda:N; under torchrun, cuda:LOCAL_RANK
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto`, `cpu`, `cuda` or `cuda:N` -> the device, or a ValueError naming what is missing. Under
+    torchrun each rank takes the GPU of its LOCAL_RANK."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return torch.device("cpu")
+    if not (name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit())):
+        raise ValueError(f"--device must be auto, cpu, cuda or cuda:N, got {name!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: no CUDA device here (torch {torch.__version__}); use --device cpu")
+    if "LOCAL_RANK" in os.environ:  # torchrun: one GPU per rank
+        index = int(os.environ["LOCAL_RANK"])
+    else:
+        index = int(name[5:]) if name.startswith("cuda:") else 0
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    torch.cuda.set_device(index)
+    return torch.device("cuda", index)
 
 
 def dist_info() -> tuple[int, int]:
@@ -110,11 +132,16 @@ def dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def setup_distributed() -> tuple[int, int]:
-    """Join the process group when started by torchrun (RANK/WORLD_SIZE set); else single process."""
+def setup_distributed(device: torch.device | None = None) -> tuple[int, int]:
+    """Join the process group when started by torchrun (RANK/WORLD_SIZE set); else single process.
+    nccl where the model is on a GPU, gloo on the CPU (a CUDA machine training on its CPU too)."""
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group("nccl" if device is not None and device.type == "cuda" else "gloo")
     return dist_info()
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return batch if device.type == "cpu" else {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
@@ -133,9 +160,11 @@ def loss_weights(cfg: TrainConfig, epoch: int) -> tuple[float, float]:
 
 
 def train_step(model, batch, optimizer, scheduler, grad_clip: float, il_weight: float = 1.0,
-               vqa_weight: float = 0.0) -> dict:
+               vqa_weight: float = 0.0, device: torch.device = torch.device("cpu")) -> dict:
     model.train()
-    loss, metrics = model(batch, vqa_weight=vqa_weight, il_weight=il_weight)
+    # bf16 autocast on a GPU (the weights and the optimiser stay float32); the CPU runs float32
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+        loss, metrics = model(to_device(batch, device), vqa_weight=vqa_weight, il_weight=il_weight)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
@@ -145,7 +174,8 @@ def train_step(model, batch, optimizer, scheduler, grad_clip: float, il_weight: 
 
 
 @torch.no_grad()
-def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
+def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int, device: torch.device = torch.device("cpu")
+             ) -> float:
     """Mean validation loss at fixed query strides (the same every epoch: comparable numbers), at
     the stride only, as the closed loop queries."""
     model.eval()
@@ -154,7 +184,8 @@ def validate(model, episodes, cfg: TrainConfig, policy_cfg, seed: int) -> float:
     for i in range(0, len(episodes), cfg.batch_size):
         batch = make_batch(episodes[i:i + cfg.batch_size], rng, policy_cfg.stride, policy_cfg.horizon,
                            cfg.queries_per_episode, strided_queries=True)
-        losses.append(float(model(batch)[0]))
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            losses.append(float(model(to_device(batch, device))[0]))
     return float(np.mean(losses)) if losses else float("nan")
 
 
@@ -176,7 +207,8 @@ def train(spec: TrainSpec) -> dict:
     from halo_policy.models.registry import policy_config
     from halo_policy.models.vision import build_backbone
 
-    rank, world = setup_distributed()
+    device = resolve_device(spec.device)
+    rank, world = setup_distributed(device)
     presets.check(spec.preset)
     out = Path(spec.out)
     if spec.resume:
@@ -253,6 +285,7 @@ def train(spec: TrainSpec) -> dict:
     model.set_normalization(**normalization_stats(train_eps))
     if vocab is not None:
         model.answer_ids.copy_(torch.tensor(vocab.ids))
+    model.to(device)
     steps_per_epoch = max(1, math.ceil(len(train_eps) / (cfg.batch_size * world)))
     total_steps = steps_per_epoch * cfg.epochs
     # fused: one kernel over all parameters; on one CPU thread the per-tensor loop took ~13% of a step
@@ -275,7 +308,8 @@ def train(spec: TrainSpec) -> dict:
             state["rng"] = saved_state["rank_rngs"][rank]
     train_model = model
     if world > 1:
-        train_model = torch.nn.parallel.DistributedDataParallel(model)
+        train_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
 
     if rank == 0 and not spec.resume:
         ckpt.write_config(out, {
@@ -307,7 +341,7 @@ def train(spec: TrainSpec) -> dict:
                                cfg.queries_per_episode, cfg.proprio_noise, augment=True,
                                questions=cfg.vqa_questions if vocab is not None else 0)
             il_w, vqa_w = loss_weights(cfg, state["epoch"]) if vocab is not None else (1.0, 0.0)
-            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w)
+            metrics = train_step(train_model, batch, optimizer, scheduler, cfg.grad_clip, il_w, vqa_w, device)
             state["step"] += 1
             if writer:
                 for name, value in metrics.items():
@@ -317,7 +351,7 @@ def train(spec: TrainSpec) -> dict:
         state["train_seconds"] = time.perf_counter() - started
         state["rng"] = rng.bit_generator.state
         if rank == 0:
-            val = validate(model, val_eps, cfg, policy_cfg, cfg.seed) if val_eps else metrics["l1"]
+            val = validate(model, val_eps, cfg, policy_cfg, cfg.seed, device) if val_eps else metrics["l1"]
             writer.add_scalar("val/l1", val, state["step"])
             if val < state["best_val"]:
                 state["best_val"], state["best_epoch"] = val, state["epoch"]
