@@ -84,3 +84,37 @@ def test_within_waiting_a_held_directory_is_waited_for(tmp_path, capsys):
         assert f"pid {os.getpid()} (halo bench)" in (out / HOLDER).read_text()
     proc.wait()
     assert f"waiting for {out}, in use by pid {proc.pid}" in capsys.readouterr().err
+
+
+def test_every_writing_command_refuses_a_held_directory_before_any_work(tmp_path, capsys):
+    from halo_policy.bench import BenchSpec, run_bench
+    from halo_policy.data.collect import CollectionSpec, collect
+    from halo_policy.data.feature_cache import encode_dataset
+    from halo_policy.data.importers import ImportSpec, run_import
+    from halo_policy.pipeline import JobSpec, run_job
+    from halo_policy.train.loop import TrainSpec, train
+    from halo_policy.vqa import VQASpec, generate_vqa
+
+    held = tmp_path / "held"
+    proc = _holder(held)
+    try:
+        calls = {
+            "collect": lambda: collect(CollectionSpec("RetrieveObject-v1", "quick", 1, held), progress=False),
+            "data import": lambda: run_import(ImportSpec("lerobot", tmp_path, held, progress=False)),
+            "vqa": lambda: generate_vqa(VQASpec(data=tmp_path, out=held / "q.jsonl.gz")),
+            "encode": lambda: encode_dataset(held, backbone=None),
+            "train": lambda: train(TrainSpec(data=tmp_path, out=held)),
+            "bench": lambda: run_bench(BenchSpec(out=held), say=lambda s: None),
+            "run": lambda: run_job(JobSpec(out=held), say=lambda s: None),
+        }
+        for name, call in calls.items():
+            with pytest.raises(DirectoryBusy, match=f"in use by pid {proc.pid}"):
+                call()
+        run = tmp_path / "run"
+        run.mkdir()
+        assert main(["eval", "--run", str(run), "--episodes", "1", "--out", str(held / "eval.json")]) == 2
+        assert f"in use by pid {proc.pid}" in capsys.readouterr().err
+        assert sorted(p.name for p in held.iterdir()) == [HOLDER]  # nothing written into it
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
