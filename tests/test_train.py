@@ -310,7 +310,12 @@ def test_dataset_without_cache_gets_one_built_and_stale_cache_is_rebuilt(data, t
 def test_ddp_two_processes_keep_equal_weights(data, tmp_path):
     out = tmp_path / "ddp"
     options = [f"--policy-option={k}={v}" for k, v in TINY.items()]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+    import socket
+
+    with socket.socket() as sock:  # a free port: a fixed one can be taken (it failed once in a full run)
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
            "-m", "halo_policy.cli", "train", "--data", str(data), "--out", str(out), "--epochs", "2",
            "--batch-size", "1", "--no-progress", *options]
     env = os.environ | {"OMP_NUM_THREADS": "1"}
