@@ -33,6 +33,11 @@ def cmd_train(args) -> None:
                        f"{result['best_val_l1']:.4f}", str(result["best_epoch"]),
                        f"{result['train_seconds'] / 60:.1f}", result["stop"])])
         _write_json(Path(args.out) / "train_summary.json", result)
+    import torch.distributed as dist
+
+    if dist.is_initialized():  # under torchrun: leave together and close the group, or a rank that exits
+        dist.barrier()  # while gloo's threads still run aborts ("terminate called without an active exception")
+        dist.destroy_process_group()
 
 
 def _check_eval_out(out: Path) -> None:
