@@ -83,6 +83,7 @@ class BenchSpec:
             i, _, n = str(self.shard).partition("/")
             if not (i.isdigit() and n.isdigit() and 1 <= int(i) <= int(n)):
                 raise ValueError(f"shard must be I/N with 1 <= I <= N, e.g. 2/4; got {self.shard!r}")
+            self.shard = f"{int(i)}/{int(n)}"
         bad = sorted(set(self.conditions) - set(CONDITIONS))
         if bad:
             raise ValueError(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
@@ -90,6 +91,15 @@ class BenchSpec:
             raise ValueError(f"jobs >= 1, eval_episodes >= 1 and episodes >= 2 needed; got {self.jobs}, "
                              f"{self.eval_episodes}, {self.episodes}")
 
+    @property
+    def shard_of(self) -> tuple[int, int] | None:
+        """(I, N) of `--shard I/N`, or None."""
+        return None if self.shard is None else tuple(int(x) for x in self.shard.split("/"))
+
+    @property
+    def results_stem(self) -> str:
+        """The tables' file stem: a shard's hold its own cells, beside the others'."""
+        return "results" if self.shard is None else "results.shard-{}-of-{}".format(*self.shard_of)
 
     def check_options(self) -> None:
         """Every cell's policy and training options, and the seeds, checked before any demonstration is
@@ -138,7 +148,7 @@ def _cell_keys(spec: BenchSpec) -> list[tuple]:
             for p in spec.policies for s in spec.seeds]
     if spec.shard is None or spec.tables_only:
         return keys
-    i, n = (int(x) for x in str(spec.shard).split("/"))
+    i, n = spec.shard_of
     return keys[(i - 1) * len(keys) // n: i * len(keys) // n]
 
 
@@ -160,8 +170,7 @@ def _lock_dir(spec: BenchSpec) -> Path | None:
         return None
     if spec.shard is None:
         return spec.out
-    i, n = str(spec.shard).split("/")
-    return spec.out / f".shard-{i}-of-{n}"
+    return spec.out / f".{spec.results_stem.removeprefix('results.')}"
 
 
 def _done(cell) -> bool:
@@ -277,8 +286,7 @@ def run_bench(spec: BenchSpec, say=print) -> dict[str, Any]:
                "episodes": spec.episodes, "eval_episodes": spec.eval_episodes, "train_minutes": spec.train_minutes,
                "wall_minutes": None if spec.tables_only else (time.perf_counter() - started) / 60,
                "cells": len(cells), "cells_done": len(records), "shard": spec.shard, "records": ordered}
-    # a shard's tables hold its own cells, beside the others' (`--tables-only` writes the whole table)
-    stem = "results" if spec.shard is None else "results.shard-{}-of-{}".format(*str(spec.shard).split("/"))
+    stem = spec.results_stem  # `--tables-only` writes the whole table
     write_json(spec.out / f"{stem}.json", results)
     (spec.out / f"{stem}.md").write_text(format_tables(results))
     plot_results(results, spec.out / f"{stem}.png")

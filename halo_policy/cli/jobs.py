@@ -35,8 +35,7 @@ def _cmd_bench(args) -> None:
     results = run_bench(spec)
     print()
     print(format_tables(results))
-    stem = "results" if spec.shard is None else "results.shard-{}-of-{}".format(*spec.shard.split("/"))
-    print(f"written to {spec.out / stem}.json, .md and .png"
+    print(f"written to {spec.out / spec.results_stem}.json, .md and .png"
           + ("; `halo bench --tables-only` with the same options writes the whole table" if spec.shard else ""))
 
 
