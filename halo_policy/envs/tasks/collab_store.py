@@ -25,7 +25,7 @@ PARTNER_HOME = np.array([0.40, 0.20, 0.30])  # its mount; it reaches x 0.0 .. 0.
 PARK = np.array([0.62, 0.20, 0.32])  # out of both cameras' views, like its supply on the shelf
 SUPPLY_X, SUPPLY_Y = 0.62, (0.10, 0.20, 0.30)
 WATCH = np.array([-0.17, -0.12, 0.26])  # the robot waits here, away from the partner's path
-LEFT_LOW, LEFT_HIGH = (-0.28, -0.2, 0.2), (-0.1, -0.04, 0.28)
+WAIT_END = np.array([-0.25, -0.05, 0.22])  # then glides here from WATCH, the same way every episode
 
 
 @dataclass(frozen=True)
@@ -228,7 +228,7 @@ class CollabStoreExpert(ScriptedExpert):
         yield from self.move_to(WATCH, tol=0.01)
         while not task.partner_done:  # watch the partner (idling on the left, out of its way)
             yield from self.hold(1)
-        yield from self.wander(self.rng.integers(c.robot_wait[0], c.robot_wait[1] + 1), LEFT_LOW, LEFT_HIGH)
+        yield from self.glide(WATCH, WAIT_END, self.rng.integers(c.robot_wait[0], c.robot_wait[1] + 1))
         self.mark_decision()  # purple or green first: how many did the partner store?
         # purple blocks nearest the hole first: a rule the policy can see (a random order among identical
         # blocks makes the demonstrations multimodal; StoreNObjects' expert says what that cost)

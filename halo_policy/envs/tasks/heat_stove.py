@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from halo_policy.envs import scene as sc
-from halo_policy.envs.base import MAX_DELTA, Task
+from halo_policy.envs.base import Task
 from halo_policy.envs.experts import CLOSED, ScriptedExpert
 from halo_policy.envs.registry import register_task
 from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
@@ -171,30 +171,24 @@ class HeatStoveExpert(ScriptedExpert):
             yield from self.push()
         if not self.reactive:
             self.belief = dict(task.hidden)  # perfect memory: it saw when the stove went on
-        yield from self.wander(CUE_STEPS)
-        off_step = self.belief["on_step"] + task.heat_steps
-        for a in self.wander(10**9):  # heating: wander until it is time to head for the button
-            if self.env.step_count >= off_step - PUSH_LEAD - self.travel_steps(task.hover_pos()):
-                break
-            yield a
-        self.mark_decision()
-        yield from self.push(at=off_step)
+        # heating: the hand waits still over the button, so that nothing in view tells for how long
+        # the stove has been on, and the off press starts from where the on press did. (It wandered
+        # before: the v1 oracle reached the button on time but from wherever it was, still moving,
+        # and pushed short; 49 of 50 episodes never turned the stove off)
+        yield from self.push(at=self.belief["on_step"] + task.heat_steps)
         yield from self.hold(3)
 
     def push(self, at: int | None = None):
-        """Press the button down with closed fingers from just above it, landing at step `at` if given."""
+        """Press the button down with closed fingers from just above it, landing at step `at` if given
+        (waiting still over it until then)."""
         hover = self.task.hover_pos()
         hover[:2] = self.aimed(*hover[:2])
         yield from self.set_grip(CLOSED, 1)
         yield from self.move_to(hover + (0, 0, 0.03), tol=0.01, speed=max(self.style.speed, 0.8))
         yield from self.move_to(hover, tol=0.005, jitter=False)
         if at is not None:
-            yield from self.wait_until(at - PUSH_LEAD)
+            yield from self.glide(hover, hover, at - PUSH_LEAD - self.env.step_count)
+            self.mark_decision()
         yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004, speed=0.5, max_steps=6,
                                 jitter=False)
         yield from self.move_to(hover + (0, 0, 0.04), tol=0.01, jitter=False)
-
-    def travel_steps(self, target) -> int:
-        """A generous estimate of the steps to reach `target` (and settle there) at 0.8 of full speed."""
-        dist = float(np.linalg.norm(np.asarray(target) - self.env.hand_pos()))
-        return int(np.ceil(dist / (0.8 * MAX_DELTA))) + 8

@@ -21,8 +21,9 @@ BUTTON_XY, BUTTON_RGBA = (-0.22, -0.1), (0.85, 0.15, 0.15, 1)
 CELLS = [(x, y) for y in (-0.22, -0.09, 0.04) for x in (-0.07, 0.06, 0.19)]
 CARRY_Z = 0.16  # palm height with a block
 DROP_PALM_Z = 0.13  # let go here: the block's bottom ~6 cm over the hole
-# after storing, the hand waits over the front of the table
-WAIT_LOW, WAIT_HIGH = (-0.12, -0.14, 0.15), (0.12, -0.03, 0.20)
+# after storing, the hand glides over the front of the table from WAIT_START to WAIT_END (the same
+# way after every block, so the path tells how far the wait has gone, not how many are stored)
+WAIT_START, WAIT_END = (-0.10, -0.05, 0.18), (0.10, -0.11, 0.18)
 CYCLE_EST, PRESS_EST = 60, 40  # steps of one pick-and-store cycle and of the press, for pacing
 
 
@@ -33,7 +34,7 @@ class StoreNObjectsConfig:
     num_to_store: tuple[int, ...] = (2,)
     extra_objects: tuple[int, ...] = (1, 2, 3)  # M - N, drawn per episode
     hold_steps: tuple[int, int] = (2, 5)  # robot still at the start
-    # wandering after each stored block, before deciding: longer than the local layers' window
+    # waiting after each stored block, before deciding: longer than the local layers' window
     # (64 control steps at either preset), so the last store is remembered, not seen in the recent past
     gap_steps: tuple[int, int] = (68, 80)
     target_steps: int = 0  # if > 0, gaps are stretched so the expert's episode lasts about this long
@@ -172,8 +173,8 @@ class StoreNObjectsExpert(ScriptedExpert):
         stored = 0
         while True:
             if stored:  # back over the front of the table, let time pass, then decide from memory
-                yield from self.move_to(self.rng.uniform(WAIT_LOW, WAIT_HIGH), tol=0.02)
-                yield from self.wander(self._gap(stored, N), WAIT_LOW, WAIT_HIGH)
+                yield from self.move_to(WAIT_START, tol=0.01)
+                yield from self.glide(WAIT_START, WAIT_END, self._gap(stored, N))
                 self.mark_decision()
             remaining = task.on_table()  # seen; how many went into the bin must be remembered
             if not remaining or (stored and M - len(remaining) >= N):
