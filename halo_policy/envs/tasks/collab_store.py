@@ -10,7 +10,7 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import MAX_DELTA, SETPOINT_LEAD, Task
 from halo_policy.envs.experts import ScriptedExpert
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
+from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges, one_hot
 
 PURPLE, GREEN = (0.55, 0.2, 0.75, 1), (0.15, 0.7, 0.2, 1)
 # the 'bin' is a chute (scene.add_chute): what the partner and the robot drop in falls under the table,
@@ -19,8 +19,12 @@ BIN_XY = (0.14, 0.08)
 RELEASE_Z, CARRY_Z = 0.08, 0.16  # block centre when let go over the hole; palm height when carrying
 PARTNER_LIFT_Z, PICK_Z = 0.24, 0.14  # the partner's carrying height; the robot's over its own pile
 MAX_PILE = 4  # with the green block, five of the six cells: the spurious split keeps one free for it
-# the robot's pile: grid cells sc.GRASP_CLEARANCE apart, no jitter, one block (or the green one) each
-PILE_CELLS = [(x, y) for x in (-0.32, -0.19) for y in (-0.22, -0.09, 0.04)]
+# the robot's pile: grid cells sc.GRASP_CLEARANCE apart, no jitter, one block (or the green one) each,
+# farthest from the hole first. The n purple blocks fill the first n cells and the green one the next,
+# and the expert stores the purple nearest the hole: a policy learns a few grasp places, not a block
+# anywhere on the grid (StoreNObjects does the same)
+PILE_CELLS = sorted(((x, y) for x in (-0.32, -0.19) for y in (-0.22, -0.09, 0.04)),
+                    key=lambda c: -float(np.hypot(c[0] - BIN_XY[0], c[1] - BIN_XY[1])))
 PARTNER_HOME = np.array([0.40, 0.20, 0.30])  # its mount; it reaches x 0.0 .. 0.8
 PARK = np.array([0.62, 0.20, 0.32])  # out of both cameras' views, like its supply on the shelf
 SUPPLY_X, SUPPLY_Y = 0.62, (0.10, 0.20, 0.30)
@@ -89,11 +93,11 @@ class CollabStore(Task):
         for i in range(c.total):
             env.set_free_body(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF))
         n = int(rng.integers(c.pile_size[0], c.pile_size[1] + 1))
-        cells = rng.permutation(len(PILE_CELLS))[: n + 1]
+        cells = list(range(n + 1))
         if c.spurious:  # the green block (last) goes to cell P - 1, or away from it
             agree = rng.random() < c.spurious
-            rest = [k for k in rng.permutation(len(PILE_CELLS)) if k != P - 1]
-            cells = np.array(rest[:n] + [P - 1]) if agree else np.array(rest[: n + 1])
+            rest = [k for k in range(len(PILE_CELLS)) if k != P - 1]
+            cells = rest[:n] + [P - 1] if agree else rest[: n + 1]
         self.pile = [f"rblock{j}" for j in range(n)]
         self.purples = [f"pblock{i}" for i in range(c.total)] + self.pile
         for k, body in enumerate(self.pile + ["green"]):
@@ -186,9 +190,11 @@ class CollabStore(Task):
     memory_failure = "wrong count: stored the green block with another number of purple ones in"
 
     def oracle_features(self, step: int) -> np.ndarray:
+        # how many purple blocks are still to add, one-hot: index 0 says the green block now. As scaled
+        # counts (partner / total, robot / total) the v1 oracle took 0.36 of its decisions right
         total, partner = self.config.total, self.hidden["partner_blocks"]
         robot = len(self.events_before("robot_stored_block", step))
-        return np.array([partner / total, robot / total, float(partner + robot >= total), 0.0], np.float32)
+        return one_hot(min(max(total - partner - robot, 0), 3))
 
     def milestones(self) -> list[tuple[str, bool]]:
         robot = sum(b in self.stored for b in self.pile)

@@ -18,8 +18,8 @@ BURNER_RADIUS = 0.07
 PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
-PUSH_SPEED = 0.12  # of the full step: the palm goes down ~2.4 mm a step
-PUSH_LEAD = 10  # control steps from starting the (slow) push to the press registering (median, measured: 7-12)
+OFF_PUSH_SPEED = 0.12  # of the full step: the palm goes down ~2.4 mm a step when turning the stove off
+OFF_PUSH_LEAD = 10  # control steps from starting the off push to the press registering (median, measured: 7-12)
 EARLY_ON_SLACK = 30  # steps from the end of the shortest start delay within which an early on press lands
 TYPICAL_PRESS_STEPS = 18  # from the end of the start delay to the on press registering (median, measured)
 
@@ -188,10 +188,12 @@ class HeatStoveExpert(ScriptedExpert):
         yield from self.move_to(hover + (0, 0, 0.03), tol=0.01, speed=max(self.style.speed, 0.8))
         yield from self.move_to(hover, tol=0.005, jitter=False)
         if at is not None:
-            yield from self.glide(hover, hover, at - PUSH_LEAD - self.env.step_count)
+            yield from self.glide(hover, hover, at - OFF_PUSH_LEAD - self.env.step_count)
             self.mark_decision()
-        # slowly (~15 steps down): a policy unsure by a few steps of when to start still pushes, where a
-        # 4-step push was imitated as none at all
-        yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004, speed=PUSH_SPEED,
-                                max_steps=24, jitter=False)
+        # the off press goes down slowly (~15 steps): a policy unsure by a few steps of when to start
+        # still pushes, where a 4-step push was imitated as none at all. The on press stays quick: slow,
+        # it was imitated as a push that never came back up, holding the button down
+        yield from self.move_to(hover - (0, 0, HOVER_DZ - PUSH_DZ), tol=0.004,
+                                speed=0.5 if at is None else OFF_PUSH_SPEED, max_steps=6 if at is None else 24,
+                                jitter=False)
         yield from self.move_to(hover + (0, 0, 0.04), tol=0.01, jitter=False)

@@ -10,15 +10,19 @@ from halo_policy.envs import scene as sc
 from halo_policy.envs.base import Task
 from halo_policy.envs.experts import OPEN, ScriptedExpert, Skill
 from halo_policy.envs.registry import register_task
-from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges
+from halo_policy.envs.tasks.common import DISTRACTOR_COLOURS, check_positive, check_probability, check_ranges, one_hot
 
 # the 'bin' is a chute (scene.add_chute): a block let go over its hole falls under the table, where
 # no camera sees it, so the count stored must be remembered, not looked up
 BIN_XY = (0.19, 0.2)
 BUTTON_XY, BUTTON_RGBA = (-0.22, -0.1), (0.85, 0.15, 0.15, 1)
 # the blocks start on grid cells sc.GRASP_CLEARANCE apart (no jitter, no yaw): an open finger 3 cm off
-# never touches a neighbour, and the hole and the button stay clear too
-CELLS = [(x, y) for y in (-0.22, -0.09, 0.04) for x in (-0.07, 0.06, 0.19)]
+# never touches a neighbour, and the hole and the button stay clear too. M blocks fill the first M
+# cells, farthest from the hole first, and the expert stores the one nearest the hole: what is left is
+# again the first cells, the layout of an episode that began with fewer blocks, so the table does not
+# tell how many went in; and a policy learns 5 grasp places, not a block anywhere on a 9-cell grid
+CELLS = sorted(((x, y) for y in (-0.22, -0.09, 0.04) for x in (-0.07, 0.06, 0.19)),
+               key=lambda c: -float(np.hypot(c[0] - BIN_XY[0], c[1] - BIN_XY[1])))
 CARRY_Z = 0.16  # palm height with a block
 DROP_PALM_Z = 0.13  # let go here: the block's bottom ~6 cm over the hole
 # after storing, the hand glides over the front of the table from WAIT_START to WAIT_END (the same
@@ -94,11 +98,10 @@ class StoreNObjects(Task):
         self.bin_xy, self.button_xy = np.asarray(BIN_XY), np.asarray(BUTTON_XY)
         self.button_qadr = env.model.joint("button_joint").qposadr[0]
         colour = DISTRACTOR_COLOURS[int(rng.integers(len(DISTRACTOR_COLOURS)))]
-        cells = rng.permutation(len(CELLS))[:M]
         for j in range(c.max_objects):
             env.set_rgba(f"cube{j}", colour)
             if j < M:
-                env.set_free_body(f"cube{j}", (*CELLS[cells[j]], sc.CUBE_HALF))
+                env.set_free_body(f"cube{j}", (*CELLS[j], sc.CUBE_HALF))
             else:
                 env.park(f"cube{j}", slot=j)
         self.cubes = [f"cube{j}" for j in range(M)]
@@ -137,8 +140,11 @@ class StoreNObjects(Task):
     memory_failure = "wrong count: pressed the button with another number stored"
 
     def oracle_features(self, step: int) -> np.ndarray:
+        # how many are still to store (3: three or more), one-hot: index 0 says press the button now.
+        # As scaled counts the oracle did not act on it (decisions 16 of 17 right but 0.32 success;
+        # CollabStore's, the same way, 0.36 of its decisions right)
         n, stored = self.hidden["num_to_store"], len(self.events_before("stored_block", step))
-        return np.array([stored / 4, (n - stored) / 4, float(stored >= n), 0.0], np.float32)
+        return one_hot(min(max(n - stored, 0), 3))
 
     def milestones(self) -> list[tuple[str, bool]]:
         n, stored = self.hidden["num_to_store"], len(self.stored)
