@@ -31,12 +31,13 @@ class HeatStoveConfig:
     # outlasts the local layers' window (64 control steps), so when the stove went on is remembered
     minute_steps: int = 24
     # steps the robot wanders before turning the stove on: wide, so that guessing the on step stays
-    # near chance (~0.15 at +-8 steps of 100)
-    start_delay: tuple[int, int] = (10, 110)
-    # the heating may be off by this many steps: a window of 17, wider than one query stride (8), so a
-    # policy queried every stride can hit it
-    tolerance: int = 8
-    max_steps: int = 400
+    # near chance (~0.15: a window of 25 steps in a spread of 160)
+    start_delay: tuple[int, int] = (10, 170)
+    # the heating may be off by this many steps: a window of 25, three query strides (8). At +-8 the
+    # oracle turned the stove off a mean 5 steps early and missed the window 13 times in 35
+    # (docs/experiments/2026-12-24-glide-waits.md)
+    tolerance: int = 12
+    max_steps: int = 460
     # training split with a spurious cue: with this probability the expert turns the stove on after
     # the shortest start delay, so the clock alone tells when to turn it off (docs/conditions.md)
     spurious: float = 0.0
