@@ -173,15 +173,11 @@ class ScriptedExpert:
 
     def glide(self, start, end, steps: int) -> Skill:
         """Move the hand from `start` to `end` in exactly `steps` steps along a straight line, at
-        constant speed (a still hold where they are equal), correcting drift. A wait whose progress
-        shows in the hand's place: a policy can see when it ends, which it cannot in a random wander
-        (the v1 oracle on StoreNObjects and HeatStove, docs/experiments/2026-12-24-glide-waits.md)."""
+        constant speed (a still hold where they are equal), correcting drift: a wait that is the same
+        in every episode, so that what follows it starts from one place, not from wherever a random
+        wander ended (docs/experiments/2026-12-24-glide-waits.md)."""
         start, end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
         steps = max(1, int(steps))
         for i in range(1, steps + 1):
             target = start + (end - start) * i / steps
             yield self._action(0.5 * (target - self.env.hand_pos()), 1.0)
-
-    def wait_until(self, step: int) -> Skill:
-        while self.env.step_count < step:
-            yield self._action(np.zeros(3), 0.0)
