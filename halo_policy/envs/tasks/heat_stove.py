@@ -19,7 +19,7 @@ PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed be
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
 OFF_PUSH_SPEED = 0.12  # of the full step: the palm goes down ~2.4 mm a step when turning the stove off
-OFF_PUSH_LEAD = 10  # control steps from starting the off push to the press registering (median, measured: 7-12)
+OFF_PUSH_LEAD = 10  # control steps from starting the off push to the press registering (median, measured: 7-15)
 EARLY_ON_SLACK = 30  # steps from the end of the shortest start delay within which an early on press lands
 TYPICAL_PRESS_STEPS = 18  # from the end of the start delay to the on press registering (median, measured)
 

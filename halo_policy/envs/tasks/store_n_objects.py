@@ -141,8 +141,7 @@ class StoreNObjects(Task):
 
     def oracle_features(self, step: int) -> np.ndarray:
         # how many are still to store (3: three or more), one-hot: index 0 says press the button now.
-        # As scaled counts the oracle did not act on it (decisions 16 of 17 right but 0.32 success;
-        # CollabStore's, the same way, 0.36 of its decisions right)
+        # One-hot as CollabStore's, whose oracle, told scaled counts, took 0.36 of its decisions right
         n, stored = self.hidden["num_to_store"], len(self.events_before("stored_block", step))
         return one_hot(min(max(n - stored, 0), 3))
 
