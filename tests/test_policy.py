@@ -55,7 +55,7 @@ def parallel_readouts(policy, batch):
 @pytest.mark.parametrize("attention,options", [
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
-    ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
+    ("topk", dict(action_entries=False, time_codes="none", use_velocity=False)),
     ("topk", dict(memory_proprio=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
 ])
@@ -112,7 +112,7 @@ def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(atten
 
 def test_switched_off_inputs_have_no_effect():
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(use_velocity=False, use_time=False)).eval()
+    policy = HaloPolicy(tiny_config(use_velocity=False, time_codes="none")).eval()
     batch = random_episode_batch()
     other = {**batch, K.PROPRIO: batch[K.PROPRIO].clone(), K.QUERY_STEPS: batch[K.QUERY_STEPS] + 40}
     other[K.PROPRIO][..., 3:6] += 5.0  # hand velocity
@@ -372,6 +372,35 @@ def test_runs_saved_with_a_removed_option_load_where_it_was_off_and_are_refused_
                      ("box_relation", True)):
         with pytest.raises(ValueError, match=f"trained with {name}, an option removed .*docs/experiments/"):
             PolicyConfig.from_saved(off | {name: on})
+
+
+def test_relative_time_codes_start_at_a_random_origin_in_training_only():
+    from halo_policy.models.config import TIME_ORIGINS
+
+    torch.manual_seed(0)
+    policy = HaloPolicy(tiny_config(dropout=0.0))
+    batch = random_episode_batch()
+    origins = policy._origins(4000, "cpu", random=True)
+    assert origins.min() >= 0 and origins.max() < TIME_ORIGINS and origins.float().std() > TIME_ORIGINS / 4
+    # training: each pass draws new origins, so the same batch gives other outputs
+    assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, batch))
+    policy.eval()  # evaluation: one fixed origin, the same outputs; "absolute" counts from step 0
+    torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, batch))
+    absolute = HaloPolicy(tiny_config(dropout=0.0, time_codes="absolute"))
+    absolute.load_state_dict(policy.state_dict())
+    absolute.eval()
+    assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(absolute, batch))
+    absolute.reset()
+    assert absolute._step == 0 and (policy.reset() or policy._step) == TIME_ORIGINS // 2
+
+
+def test_runs_saved_with_the_time_switch_load_with_their_clock():
+    saved = tiny_config().to_dict()
+    del saved["time_codes"]
+    assert PolicyConfig.from_saved(saved | {"use_time": True}).time_codes == "absolute"
+    assert PolicyConfig.from_saved(saved | {"use_time": False}).time_codes == "none"
+    with pytest.raises(ValueError, match="time_codes must be one of relative, absolute, none"):
+        tiny_config(time_codes="episode")
 
 
 def test_a_run_saved_with_a_field_this_version_lacks_names_it():

@@ -18,7 +18,7 @@ from torch import nn
 
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
-from halo_policy.models.config import PROPRIO_VELOCITY, PolicyConfig
+from halo_policy.models.config import PROPRIO_VELOCITY, TIME_ORIGINS, PolicyConfig
 from halo_policy.models.encoders import AttentionPool, SpatialKeypoints, TextEncoder, time_embedding
 from halo_policy.models.text_head import AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MemoryTransformer
@@ -86,7 +86,16 @@ class HaloPolicy(nn.Module):
     # --- embeddings ------------------------------------------------------------------------------
     def _time(self, steps):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
-        return emb if self.config.use_time else torch.zeros_like(emb)
+        return emb if self.config.time_codes != "none" else torch.zeros_like(emb)
+
+    def _origins(self, batch_size: int, device, random: bool) -> torch.Tensor:
+        """(B, 1) the step each episode's time codes count from (`PolicyConfig.time_codes`): with
+        `random` (training) drawn per episode, else the middle of the range (evaluation, closed loop)."""
+        if self.config.time_codes != "relative":
+            return torch.zeros(batch_size, 1, dtype=torch.long, device=device)
+        if random:
+            return torch.randint(0, TIME_ORIGINS, (batch_size, 1), device=device)
+        return torch.full((batch_size, 1), TIME_ORIGINS // 2, dtype=torch.long, device=device)
 
     def _camera(self, tokens, which):
         """One camera's tokens (..., n, f) -> its embedding (..., d): pooled content plus keypoints."""
@@ -139,12 +148,13 @@ class HaloPolicy(nn.Module):
         return self.action_head(readout).unflatten(-1, (c.horizon, c.action_dim))
 
     # --- training ----------------------------------------------------------------------------------
-    def _memory(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """The episodes' memory entries (B, N, d) and their validity (B, N), in time order."""
+    def _memory(self, batch: dict, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The episodes' memory entries (B, N, d) and their validity (B, N), in time order; their
+        time codes count from `origins` (B, 1)."""
         c = self.config
         feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
         B, Fr = proprio.shape[:2]
-        frame_steps = (torch.arange(Fr, device=proprio.device) * c.stride).expand(B, Fr)
+        frame_steps = torch.arange(Fr, device=proprio.device) * c.stride + origins
         if self.entry_mlp is not None:
             if K.MEMORY_INPUT not in batch:
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
@@ -168,17 +178,19 @@ class HaloPolicy(nn.Module):
         keys = batch[K.FRAME_KEY]
         return keys[:, :, None].expand(*keys.shape, self.config.entries_per_stride).flatten(1)
 
-    def _question_steps(self, batch: dict) -> torch.Tensor:
+    def _question_steps(self, batch: dict, origins: torch.Tensor) -> torch.Tensor:
         """Step tokens (B, V, T, d) of the questions: their frame's observation, the question in place
-        of the instruction."""
+        of the instruction; time codes from `origins` (B, 1)."""
         B, V = batch[K.VQA_STEPS].shape
+        vqa_steps = batch[K.VQA_STEPS] + origins
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
-        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
+        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], vqa_steps)
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         question = question.view(B, V, *question.shape[1:])
         if self.frame_ref_proj is not None and K.VQA_FRAME_REFS in batch:
-            question = question + self._frame_refs(batch[K.VQA_FRAME_REFS])[:, :, None]
-        return self.step_tokens(obs, question, batch[K.VQA_STEPS], blank)
+            refs = batch[K.VQA_FRAME_REFS]
+            question = question + self._frame_refs(torch.where(refs >= 0, refs + origins[..., None], refs))[:, :, None]
+        return self.step_tokens(obs, question, vqa_steps, blank)
 
     def _frame_refs(self, refs: torch.Tensor) -> torch.Tensor:
         """refs (..., R) control steps of the frames a question names, -1 for none -> (..., d): each
@@ -191,16 +203,17 @@ class HaloPolicy(nn.Module):
         """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
         Action queries and questions share one pass over the memory."""
         c = self.config
-        entries, entry_valid = self._memory(batch)
+        origins = self._origins(batch[K.PROPRIO].shape[0], batch[K.PROPRIO].device, random=self.training)
+        entries, entry_valid = self._memory(batch, origins)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, 1, d)
-        q_steps = batch[K.QUERY_STEPS]
+        q_steps = batch[K.QUERY_STEPS] + origins
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]
         has_vqa = K.VQA_ANSWER in batch and self.text_head is not None
         if has_vqa:  # questions ride along as extra queries
-            steps = torch.cat([steps, self._question_steps(batch)], dim=1)
+            steps = torch.cat([steps, self._question_steps(batch, origins)], dim=1)
             strides = torch.cat([strides, batch[K.VQA_STRIDES]], dim=1)
         out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid, self._retrieval_valid(batch))
         pred = self.actions_from(out[:, :Q, -1])  # (B, Q, H, A), normalised
@@ -221,8 +234,9 @@ class HaloPolicy(nn.Module):
         """Greedy answers to the batch's questions, as text: (B, V) strings."""
         if self.text_head is None:
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
-        entries, entry_valid = self._memory(batch)
-        out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
+        origins = self._origins(batch[K.PROPRIO].shape[0], batch[K.PROPRIO].device, random=False)
+        entries, entry_valid = self._memory(batch, origins)
+        out = self.backbone(entries, self._question_steps(batch, origins), self.config.entries_per_stride,
                             batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
         B, V = batch[K.VQA_STEPS].shape
         tokens = self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
@@ -235,7 +249,7 @@ class HaloPolicy(nn.Module):
         self.state = None
         self._pending_obs = None  # the last query's observation embeddings, written at the next query
         self._pending_key = None  # and whether it was a keyframe (hand_designed)
-        self._step = 0
+        self._step = int(self._origins(1, "cpu", random=False))  # the next query's time code
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, offset: int = 0) -> torch.Tensor:
