@@ -14,6 +14,11 @@ from halo_policy.envs.tasks.common import check_positive, check_probability, che
 
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
+# the start light at the back of the table: lit when the start delay ends, dark again once the stove
+# is on. The policy starts on a signal it sees; before it, deciding when to stop waiting was a guess
+# in time that imitation could not learn (halo missed the on press in 29 of 50 episodes)
+LIGHT_XY, LIGHT_RADIUS = (0.0, 0.22), 0.03
+LIGHT_OFF, LIGHT_ON = (0.3, 0.3, 0.32, 1), (0.1, 0.9, 0.25, 1)
 BURNER_RADIUS = 0.07
 PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
@@ -30,8 +35,8 @@ class HeatStoveConfig:
     # control steps per 'minute' (600 = real minutes at 10 Hz); at 24 the shortest heating (4 minutes)
     # outlasts the local layers' window (64 control steps), so when the stove went on is remembered
     minute_steps: int = 24
-    # steps the robot wanders before turning the stove on: wide, so that guessing the on step stays
-    # near chance (~0.15: a window of 25 steps in a spread of 160)
+    # steps the robot wanders before the start light comes on: wide, so that guessing the on step
+    # stays near chance (~0.15: a window of 25 steps in a spread of 160)
     start_delay: tuple[int, int] = (10, 170)
     # the heating may be off by this many steps: a window of 25, three query strides (8). At +-8 the
     # oracle turned the stove off a mean 5 steps early and missed the window 13 times in 35
@@ -67,6 +72,7 @@ class HeatStove(Task):
     def build(self, scene: sc.Scene) -> None:
         scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
         scene.add_button("button", (0.14, -0.06, 0), BUTTON_RGBA)
+        scene.add_pad("start_light", (*LIGHT_XY, 0), LIGHT_RADIUS, LIGHT_OFF)
 
     def annotated_objects(self) -> list[str]:
         return ["burner", "button"]
@@ -81,8 +87,11 @@ class HeatStove(Task):
         env.set_rgba("burner", OFF_RGBA)
         T = int(c.durations[int(rng.integers(len(c.durations)))])
         self.hidden = {"duration_minutes": T, "on_step": None}
-        if c.spurious:  # drawn here, from the task's stream; read by the expert
-            self.hidden["early_start"] = bool(rng.random() < c.spurious)
+        early = bool(c.spurious and rng.random() < c.spurious)  # the spurious split: the shortest delay
+        self.start_step = 2 + (c.start_delay[0] if early else int(rng.integers(c.start_delay[0], c.start_delay[1] + 1)))
+        if c.spurious:
+            self.hidden["early_start"] = early
+        env.set_rgba("start_light", LIGHT_OFF)
         self.is_on, self.is_down, self.off_step = False, False, None
 
     def instruction(self) -> str:
@@ -96,7 +105,11 @@ class HeatStove(Task):
     def heat_steps(self) -> int:
         return self.hidden["duration_minutes"] * self.config.minute_steps
 
+    def light_on(self) -> bool:
+        return self.env.step_count >= self.start_step and self.hidden["on_step"] is None
+
     def after_step(self, step: int) -> None:
+        self.env.set_rgba("start_light", LIGHT_ON if self.light_on() else LIGHT_OFF)
         q = float(self.env.data.joint("button_joint").qpos[0])
         if self.is_down:
             self.is_down = q < RELEASED_Q
@@ -107,6 +120,7 @@ class HeatStove(Task):
         if not self.is_on:
             self.is_on, self.hidden["on_step"] = True, step
             self.env.set_rgba("burner", ON_RGBA)
+            self.env.set_rgba("start_light", LIGHT_OFF)
             self.event("stove_on")
         else:
             self.is_on, self.off_step = False, step
@@ -167,8 +181,7 @@ class HeatStoveExpert(ScriptedExpert):
     def script(self):
         task = self.task
         yield from self.hold(2)
-        lo, hi = task.config.start_delay
-        yield from self.wander(lo if task.hidden.get("early_start") else self.rng.integers(lo, hi + 1))
+        yield from self.wander(task.start_step - self.env.step_count)  # until the start light comes on
         while not task.is_on:  # the on press (again, in the rare case it did not register)
             yield from self.push()
         if not self.reactive:
