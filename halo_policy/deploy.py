@@ -1,7 +1,7 @@
 """A trained run as a policy for your own control loop: ``HaloPolicy.from_pretrained(RUN).select_action(obs)``.
 
 >>> from halo_policy.deploy import DeployConfig, HaloPolicy
->>> policy = HaloPolicy.from_pretrained("runs/my_robot", DeployConfig(cameras={"agentview": "front", "wrist": "hand"},
+>>> policy = HaloPolicy.from_pretrained("runs/my_robot", DeployConfig(cameras={"top": "front", "wrist": "hand"},
 ...                                                                   proprio_key="state"))
 >>> policy.reset()                                   # at every episode start: clears the memory
 >>> while True:                                      # at policy.fps (the data's rate)
@@ -23,20 +23,20 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from halo_policy.envs.base import CAMERAS
 
 
 @dataclass
 class DeployConfig:
     """How your observations map to the run's inputs. Only this changes between robots and envs."""
 
-    cameras: dict[str, str] = field(default_factory=lambda: {c: c for c in CAMERAS})  # policy camera -> obs key
+    # the run's camera (as its training data named it) -> your observation key; None: the same names
+    cameras: dict[str, str] | None = None
     proprio_key: str = "proprio"
     proprio_dim: int | None = None  # checked against the run when given
     action_dim: int | None = None  # checked against the run when given
@@ -49,19 +49,27 @@ class DeployConfig:
     ensemble: float | None = None  # chunk ensembling decay (`halo eval --ensemble`); None: the newest chunk alone
 
     def __post_init__(self):
-        missing = [c for c in CAMERAS if c not in self.cameras]
-        if missing:
-            raise ValueError(f"DeployConfig.cameras must map the policy's cameras {list(CAMERAS)} to observation "
-                             f"keys; missing {missing} (one camera? map both to it)")
-        extra = sorted(set(self.cameras) - set(CAMERAS))
-        if extra:
-            raise ValueError(f"DeployConfig.cameras: the policy has no camera(s) {extra}; it reads {list(CAMERAS)}")
         for name in ("proprio_dim", "action_dim", "image_size", "threads", "replan"):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"DeployConfig.{name} must be >= 1, got {v}")
         if self.weights not in ("best", "last"):
             raise ValueError(f"DeployConfig.weights must be 'best' or 'last', got {self.weights!r}")
+
+
+def camera_keys(cameras: list[str], mapping: dict[str, str] | None) -> dict[str, str]:
+    """The run's cameras -> observation keys: `mapping` (DeployConfig.cameras) checked against the
+    cameras the run was trained on, or each camera's own name."""
+    if mapping is None:
+        return {c: c for c in cameras}
+    missing = [c for c in cameras if c not in mapping]
+    if missing:
+        raise ValueError(f"DeployConfig.cameras must map the run's cameras {cameras} to observation keys; "
+                         f"missing {missing} (one camera? map both to it)")
+    extra = sorted(set(mapping) - set(cameras))
+    if extra:
+        raise ValueError(f"DeployConfig.cameras: the run has no camera(s) {extra}; it was trained on {cameras}")
+    return dict(mapping)
 
 
 def to_hwc_uint8(image: Any, where: str) -> np.ndarray:
@@ -94,6 +102,7 @@ class HaloPolicy:
         c = agent.policy.config
         self.stride, self.action_dim, self.proprio_dim = c.stride, c.action_dim, c.proprio_dim
         data = run_config.get("data") or {}
+        self.cameras = camera_keys(agent.cameras, config.cameras)  # the run's camera -> your observation key
         self.image_size = int(data.get("image_size", 64))
         # the rate the data was recorded at (call select_action at it) and its instruction: saved in the
         # run; runs saved before they were read them from the training dataset, if it is still there
@@ -123,7 +132,7 @@ class HaloPolicy:
 
         import warnings
 
-        from halo_policy.eval.runner import (ClosedLoopAgent, backbone_fields, load_backbone,
+        from halo_policy.eval.runner import (ClosedLoopAgent, backbone_fields, load_backbone, run_cameras,
                                              untrained_offsets_warning, weights_file)
         from halo_policy.train.checkpoint import load_policy
 
@@ -140,7 +149,9 @@ class HaloPolicy:
         if config.device != "cpu":
             policy.to(config.device)
             backbone.to(config.device)
-        agent = ClosedLoopAgent(policy, backbone, config.ensemble, config.replan)
+        cameras = run_cameras(data)
+        camera_keys(cameras, config.cameras)  # a wrong mapping fails before the warm-up
+        agent = ClosedLoopAgent(policy, backbone, config.ensemble, config.replan, cameras)
         agent.check(int(data.get("image_size", 64)))  # backbone fits the policy; warms both up
         warning = untrained_offsets_warning(agent.replan, agent.stride, data.get("frame_every"))
         if warning:
@@ -185,7 +196,7 @@ class HaloPolicy:
 
     def _inputs(self, obs: dict) -> dict:
         mapped = {}
-        for cam, key in self.config.cameras.items():
+        for cam, key in self.cameras.items():
             if key not in obs:
                 raise KeyError(f"observation has no {key!r} (the policy's {cam} camera; DeployConfig.cameras maps it); "
                                f"keys: {sorted(obs)}")
@@ -228,6 +239,6 @@ class HaloPolicy:
 
     def __repr__(self) -> str:
         c = self.agent.policy.config
-        return (f"HaloPolicy(run={str(self.run_dir)!r}, policy={c.policy!r}, cameras={self.config.cameras}, "
+        return (f"HaloPolicy(run={str(self.run_dir)!r}, policy={c.policy!r}, cameras={self.cameras}, "
                 f"proprio_dim={self.proprio_dim}, action_dim={self.action_dim}, image_size={self.image_size}, "
                 f"stride={self.stride}, replan={self.agent.replan}, fps={self.fps:g})")

@@ -53,7 +53,7 @@ def run_dir(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("reacher")
     src = reacher_rollouts(root / "reacher.hdf5")
-    run_import(ImportSpec("robomimic", src, root / "data", cameras={"agentview": "rgb_image", "wrist": "rgb_image"},
+    run_import(ImportSpec("robomimic", src, root / "data", cameras={"front": "rgb_image"},
                           state_keys=["state"], instruction="reach the red target", fps=50, progress=False))
     result = train(TrainSpec(data=root / "data", out=root / "run", progress=False, train_overrides=TWO_STEPS,
                              policy_overrides=TINY | {"proprio_dim": 10, "action_dim": 2}))
@@ -61,7 +61,7 @@ def run_dir(tmp_path_factory):
     return root / "run"
 
 
-CONFIG = DeployConfig(cameras={"agentview": "pixels", "wrist": "pixels"}, proprio_key="state", proprio_dim=10,
+CONFIG = DeployConfig(cameras={"front": "pixels"}, proprio_key="state", proprio_dim=10,
                       action_dim=2, image_size=64)
 
 
@@ -116,7 +116,7 @@ def test_deploy_equals_the_closed_loop_agent(run_dir):
     env = gym.make("Reacher-v5", **REACHER)
     obs, _ = env.reset(seed=7)
     policy.reset()
-    agent = ClosedLoopAgent(policy.agent.policy, policy.agent.backbone)
+    agent = ClosedLoopAgent(policy.agent.policy, policy.agent.backbone, cameras=["front"])
     mine, ref, since = [], [], None
     for _ in range(2):
         o = {"pixels": env.render(), "state": obs}
@@ -129,7 +129,7 @@ def test_deploy_equals_the_closed_loop_agent(run_dir):
     obs, _ = env.reset(seed=7)
     for _ in range(2):
         img = env.render()
-        chunk, _, _ = agent.query({"agentview": img, "wrist": img, "proprio": obs.astype(np.float32)},
+        chunk, _, _ = agent.query({"front": img, "proprio": obs.astype(np.float32)},
                                   "reach the red target", since)
         since = chunk
         ref += list(chunk)
@@ -148,7 +148,7 @@ def test_replanning_deploy_equals_the_closed_loop_episode(run_dir):
     assert policy.agent.replan == 4 and "replan=4" in repr(policy)
     mine = drive(policy, steps=20, seed=9)
     assert len(policy.latencies_ms) == 5
-    agent = ClosedLoopAgent(policy.agent.policy, policy.agent.backbone, replan=4)
+    agent = ClosedLoopAgent(policy.agent.policy, policy.agent.backbone, replan=4, cameras=["front"])
     agent.policy.reset()
     env = gym.make("Reacher-v5", **REACHER)
     obs, _ = env.reset(seed=9)
@@ -156,7 +156,7 @@ def test_replanning_deploy_equals_the_closed_loop_episode(run_dir):
     while len(ref) < 20:
         img, offset = env.render(), len(ref) % policy.stride
         since = np.stack(ref[-policy.stride:]) if ref and offset == 0 else None
-        chunk, _, _ = agent.query({"agentview": img, "wrist": img, "proprio": obs.astype(np.float32)},
+        chunk, _, _ = agent.query({"front": img, "proprio": obs.astype(np.float32)},
                                   "reach the red target", since, offset)
         for a in chunk:
             ref.append(a)
@@ -180,5 +180,6 @@ def test_other_image_sizes_and_clear_errors(run_dir):
         policy.select_action({"rgb": chw, "state": np.zeros(10)})
     with pytest.raises(ValueError, match="has 4 values, the run was trained on 10"):
         policy.select_action({"pixels": chw, "state": np.zeros(4)})
-    with pytest.raises(ValueError, match="missing \\['wrist'\\]"):
-        DeployConfig(cameras={"agentview": "pixels"})
+    assert policy.agent.policy.config.num_cameras == 1 and policy.cameras == {"front": "pixels"}
+    with pytest.raises(ValueError, match="must map the run's cameras \\['front'\\].*missing \\['front'\\]"):
+        HaloPolicy.from_pretrained(run_dir, CONFIG, cameras={"agentview": "pixels"})

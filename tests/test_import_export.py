@@ -176,7 +176,7 @@ def test_lerobot_import_matches_source_and_trains(tmp_path):
     src = write_lerobot(tmp_path / "so100", eps, fps=30)
     out = tmp_path / "imported"
     summary = run_import(ImportSpec("lerobot", src, out, image_size=48, progress=False))
-    assert summary["cameras"] == ["agentview", "wrist"] and summary["fps"] == 30.0
+    assert summary["cameras"] == ["front", "wrist"] and summary["fps"] == 30.0  # the source's names
     assert not [p for p in validate_dataset(out, check_data=True) if p.severity == "error"]
     for i, e in enumerate(eps):
         ep = read_episode(out / "episodes" / f"episode_{i:06d}.h5")
@@ -184,13 +184,14 @@ def test_lerobot_import_matches_source_and_trains(tmp_path):
         np.testing.assert_array_equal(ep.actions, e["action"])
         np.testing.assert_array_equal(ep.proprio, e["state"])
         want = e["images"]["observation.images.front"][:, :, 8:56]  # 48x64 centre-cropped to 48x48
-        err = np.abs(ep.frames["agentview"].astype(int) - want).mean(axis=(1, 2, 3))
+        err = np.abs(ep.frames["front"].astype(int) - want).mean(axis=(1, 2, 3))
         assert err.max() < 6, err
         # every frame is nearer its own source frame than the neighbouring one: no off-by-one
-        shifted = np.abs(ep.frames["agentview"][1:].astype(int) - want[:-1]).mean(axis=(1, 2, 3))
+        shifted = np.abs(ep.frames["front"][1:].astype(int) - want[:-1]).mean(axis=(1, 2, 3))
         assert np.all(err[1:] < shifted)
     result = train_two_steps(out, tmp_path / "run", 6, 6)
     assert result["steps"] == 2
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["data"]["cameras"] == ["front", "wrist"]
 
 
 def test_lerobot_truncated_video_and_missing_key(tmp_path):

@@ -108,6 +108,12 @@ def load_run(run_dir, task: str | None = None, weights: str = "last"):
     return policy, config, data, data["task"]
 
 
+def run_cameras(data: dict) -> list[str]:
+    """The cameras a run was trained on, in the policy's order, from its config["data"] (runs saved
+    before they were recorded were trained on the simulator's two)."""
+    return list(data.get("cameras") or CAMERAS)
+
+
 def backbone_fields(data: dict) -> tuple[str, str | None]:
     """(backbone name, weights file or None) from a run's config["data"] (older runs saved the name alone)."""
     bb = data["backbone"]
@@ -129,7 +135,8 @@ class ClosedLoopAgent:
     more renders and queries. Policies trained on every-step frames (`halo collect --frame-every 1`)
     have seen such queries; others see them only at the stride."""
 
-    def __init__(self, policy, backbone, ensemble: float | None = None, replan: int | None = None):
+    def __init__(self, policy, backbone, ensemble: float | None = None, replan: int | None = None,
+                 cameras=CAMERAS):
         if ensemble is not None and ensemble < 0:
             raise ValueError(f"ensemble decay must be >= 0, got {ensemble}")
         self.policy = policy
@@ -144,8 +151,9 @@ class ClosedLoopAgent:
             raise ValueError(f"replan must divide the memory stride {c.stride}: one of {divisors}, got {replan}")
         if c.horizon < c.stride:
             raise ValueError(f"policy horizon ({c.horizon}) is shorter than its stride ({c.stride})")
-        if c.num_cameras != len(CAMERAS):
-            raise ValueError(f"policy expects {c.num_cameras} cameras, the env has {len(CAMERAS)} {CAMERAS}")
+        self.cameras = list(cameras)  # the observation keys of the policy's cameras, in its order
+        if c.num_cameras != len(self.cameras):
+            raise ValueError(f"policy expects {c.num_cameras} cameras, got {len(self.cameras)}: {self.cameras}")
         self.device = next(policy.parameters()).device
         self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -162,19 +170,19 @@ class ClosedLoopAgent:
         """Encode and infer once on blank input: checks the backbone fits the policy, and warms up
         both (the first call of a torch module is slower and would skew the latencies)."""
         c = self.policy.config
-        blank = np.zeros((len(CAMERAS), image_size, image_size, 3), np.uint8)
+        blank = np.zeros((len(self.cameras), image_size, image_size, 3), np.uint8)
         feats = self.backbone.encode(blank)
         if tuple(feats.shape[1:]) != (c.n_tokens, c.feature_dim):
             raise ValueError(f"backbone gives tokens of shape {tuple(feats.shape[1:])} at {image_size} px, the policy "
                              f"was trained on (n_tokens, feature_dim) = ({c.n_tokens}, {c.feature_dim})")
         self.policy.reset()
-        warm = {cam: blank[i] for i, cam in enumerate(CAMERAS)} | {"proprio": np.zeros(c.proprio_dim, np.float32)}
+        warm = {cam: blank[i] for i, cam in enumerate(self.cameras)} | {"proprio": np.zeros(c.proprio_dim, np.float32)}
         if self.uses_oracle:
             warm["oracle"] = np.zeros(c.oracle_dim, np.float32)
         if self.uses_keyframes:
             warm["keyframe"] = True
         if self.uses_memory_input:
-            warm["memory_input"] = np.zeros((len(CAMERAS), c.memory_input_dim), np.float32)
+            warm["memory_input"] = np.zeros((len(self.cameras), c.memory_input_dim), np.float32)
         self.query(warm, "warm up", None)
         self.policy.reset()
 
@@ -195,7 +203,7 @@ class ClosedLoopAgent:
         """(the next `replan` actions clipped to [-1, 1], encode ms, infer ms). `offset`: steps since
         the last stride query (0 at a stride query, which writes the memory)."""
         t0 = time.perf_counter()
-        images = np.stack([obs[cam] for cam in CAMERAS])
+        images = np.stack([obs[cam] for cam in self.cameras])
         feats = self.backbone.encode(images).to(self.device, torch.float32)[None]  # (1, C, n, f)
         t1 = time.perf_counter()
         text, mask = self.text(instruction)
@@ -484,6 +492,9 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
 
     policy, config, data, run_task = load_run(run_dir, task, weights)
     get_spec(run_task)
+    if run_cameras(data) != list(CAMERAS):
+        raise ValueError(f"run {run_dir} was trained on cameras {run_cameras(data)}; the simulator renders "
+                         f"{list(CAMERAS)}")
     seeds = [base + i for i in range(episodes)]
     train = data.get("train_seeds")
     if train is not None:

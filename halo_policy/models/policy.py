@@ -36,6 +36,10 @@ class HaloPolicy(nn.Module):
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
         self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
         self.time_proj = nn.Linear(d, d)
+        # zero at the start: with relative codes a step's own code is noise to what it does, and a
+        # random projection added that noise to every token from the first update
+        nn.init.zeros_(self.time_proj.weight)
+        nn.init.zeros_(self.time_proj.bias)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
         self.readout = nn.Parameter(torch.randn(d) * 0.02)

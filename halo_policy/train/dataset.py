@@ -18,7 +18,6 @@ import numpy as np
 import torch
 
 from halo_policy.data.store import DatasetStore
-from halo_policy.envs.base import CAMERAS
 from halo_policy.models import batch_keys as K
 from halo_policy.models.text import encode_text
 
@@ -39,6 +38,7 @@ class EpisodeArrays:
     oracle: np.ndarray | None = None  # (F, ORACLE_DIM) Task.oracle_features at each frame (oracle policy)
     keyframes: np.ndarray | None = None  # (F,) bool, envs/keyframes.py (hand_designed policy)
     memory_input: np.ndarray | None = None  # (F, C, M) baselines/memory_inputs.py (sam2act_pp, remember)
+    cameras: tuple[str, ...] = ("agentview", "wrist")  # the C cameras of `features`, in order
 
     def __post_init__(self):
         if self.frame_steps is None:
@@ -56,12 +56,16 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
     """Read every episode's arrays; NaN or shape problems raise a ValueError naming the file.
     `oracle` adds each frame's privileged features (needs the episodes' task, hidden and events)."""
     store = DatasetStore(data_dir)
-    out = []
+    out, cameras = [], None
     for i in store.existing_indices():
         path = store.episode_path(i)
         with store.open_episode(i) as ep:
             if only_successful and not ep.success:
                 continue
+            if cameras is None:
+                cameras = list(ep.cameras)  # the policy's cameras, in this order, are the data's
+            elif list(ep.cameras) != cameras:
+                raise ValueError(f"{path}: cameras {list(ep.cameras)}, the dataset's first episode has {cameras}")
             frame_steps = ep.read("frame_steps")
             strided = frame_steps[frame_steps % stride == 0]
             if stride % int(ep.meta.get("frame_every", stride)) or not np.array_equal(
@@ -78,15 +82,15 @@ def load_episodes(data_dir, cache, stride: int, max_text_tokens: int, only_succe
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: {name} holds NaN or infinite values")
-        feats = np.stack([np.asarray(cache.features(i, cam)) for cam in CAMERAS], axis=1)
+        feats = np.stack([np.asarray(cache.features(i, cam)) for cam in cameras], axis=1)
         if feats.shape[0] != len(frame_steps):
             raise ValueError(f"{path}: the feature cache has {feats.shape[0]} frames, the episode "
                              f"{len(frame_steps)}; rebuild it with `halo encode`")
         if not np.all(np.isfinite(feats)):
             raise ValueError(f"feature cache for {path} holds NaN or infinite values; rebuild it")
-        copies = [np.stack([np.asarray(c.features(i, cam)) for cam in CAMERAS], axis=1) for c in augmented_caches]
+        copies = [np.stack([np.asarray(c.features(i, cam)) for cam in cameras], axis=1) for c in augmented_caches]
         out.append(EpisodeArrays(i, feats, proprio[frame_steps], actions, text, success, frame_steps, stride, copies,
-                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors))
+                                 oracle=oracle_feats, keyframes=keys, memory_input=vectors, cameras=tuple(cameras)))
     if not out:
         raise ValueError(f"{data_dir} has no {'successful ' if only_successful else ''}episodes to train on")
     return out

@@ -267,7 +267,7 @@ def train(spec: TrainSpec) -> dict:
         _check_split(out, saved["data"], train_eps, val_eps)
     if not spec.resume:  # sizes and gripper-like dims from the data, unless set explicitly
         found = {"proprio_dim": int(episodes[0].proprio.shape[1]), "action_dim": int(episodes[0].actions.shape[1]),
-                 "binary_actions": binary_action_dims(episodes)}
+                 "num_cameras": len(episodes[0].cameras), "binary_actions": binary_action_dims(episodes)}
         if policy_cfg.memory_input != "images":
             found["memory_input_dim"] = int(episodes[0].memory_input.shape[2])
         policy_cfg = dataclasses.replace(policy_cfg, **{k: v for k, v in found.items()
@@ -317,6 +317,7 @@ def train(spec: TrainSpec) -> dict:
             "vqa": None if spec.vqa is None else str(Path(spec.vqa).resolve()),
             "data": {"dir": str(Path(spec.data).resolve()), "task": manifest.get("task"),
                      "preset": manifest.get("preset"), "image_size": image_size,
+                     "cameras": list(episodes[0].cameras),  # the policy's inputs, in order (eval, deploy)
                      # the query offsets the policy saw in training: `halo eval --replan` checks it
                      "frame_every": manifest.get("frame_every"),
                      # what a deployment needs without the dataset beside the run (deploy.py)

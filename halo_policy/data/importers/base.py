@@ -28,7 +28,6 @@ from halo_policy.data.lock import HOLDER, holds
 
 PRESET = "imported"  # the `preset` recorded for imported data
 MEMORY_STRIDE = 8  # the policy's default stride: kept frames must include every multiple of it
-TRAIN_CAMERAS = ("agentview", "wrist")  # the two camera names training and the closed loop read
 
 
 class DataImportError(DatasetError):
@@ -144,19 +143,18 @@ def check_vector(arr: Any, where: str, steps: int | None = None) -> np.ndarray:
 
 
 def default_camera_map(keys: list[str], where: str, short=lambda k: k) -> dict[str, str]:
-    """Our two training cameras from a source's image keys: one named like a wrist/hand camera becomes
-    ``wrist``, the first other one ``agentview``."""
+    """Every camera of the source, under its short name (``observation.images.top`` -> ``top``): the
+    dataset keeps the source's cameras, and a policy trained on it reads them by those names."""
     if not keys:
         raise DataImportError(f"{where}: no camera (image or video) keys found")
-    wristy = [k for k in keys if any(w in short(k).lower() for w in ("wrist", "hand", "gripper", "eye"))]
-    others = [k for k in keys if k not in wristy]
-    if len(keys) == 1:
-        raise DataImportError(
-            f"{where}: only one camera ({keys[0]!r}); training reads two cameras named agentview and wrist. Pass "
-            f"--cameras agentview={keys[0]} --cameras wrist={keys[0]} to use it for both")
-    agent = others[0] if others else keys[0]
-    wrist = next((k for k in wristy if k != agent), next(k for k in keys if k != agent))
-    return {"agentview": agent, "wrist": wrist}
+    names = {}
+    for k in keys:
+        name = short(k)
+        if name in names:
+            raise DataImportError(f"{where}: cameras {names[name]!r} and {k!r} both shorten to {name!r}; name them "
+                                  f"with --cameras NAME=KEY")
+        names[name] = k
+    return names
 
 
 # ----------------------------------------------------------------------------- conversion
@@ -268,9 +266,6 @@ def run_import(spec: ImportSpec) -> dict[str, Any]:
         raise DataImportError(f"{spec.out}: the imported dataset does not validate: {problems[0]}")
     seconds = time.perf_counter() - t0
     notes = []
-    if sorted(cameras) != sorted(TRAIN_CAMERAS):
-        notes.append(f"cameras are {cameras}; `halo train` reads two cameras named agentview and wrist "
-                     "(map them with --cameras agentview=KEY --cameras wrist=KEY)")
     with store.open_episode(0) as ep:
         actions = ep.read("actions")
     if np.abs(actions).max() > 1.0 + 1e-6:

@@ -9,8 +9,8 @@ The layout read::
                               robot0_eye_in_hand_image, robot0_eef_pos (T, 3), robot0_eef_quat (T, 4),
                               robot0_gripper_qpos (T, 2)
 
-Defaults: cameras ``agentview <- agentview_image``, ``wrist <- robot0_eye_in_hand_image`` (else the
-``*_image`` keys by name), state ``robot0_eef_pos + robot0_eef_quat + robot0_gripper_qpos`` (those
+Defaults: cameras ``agentview <- agentview_image``, ``wrist <- robot0_eye_in_hand_image`` (else every
+``*_image``/``*_rgb`` key, named without the suffix), state ``robot0_eef_pos + robot0_eef_quat + robot0_gripper_qpos`` (those
 present), action ``actions``, rate ``env_kwargs.control_freq`` (robosuite: 20 Hz) unless ``--fps``.
 robomimic has no language: the instruction is ``--instruction``, else a demo's
 ``language_instruction``/``lang`` attribute, else ``problem_info.language_instruction`` (LIBERO-style
@@ -87,7 +87,8 @@ class RobomimicSource:
             self.cameras = dict(DEFAULT_CAMERAS)
         else:
             images = [k for k in obs_keys if k.endswith("_image") or k.endswith("_rgb")]
-            self.cameras = default_camera_map(images, f"{self.path}: {self.demos[0]}/obs")
+            self.cameras = default_camera_map(images, f"{self.path}: {self.demos[0]}/obs",
+                                              short=lambda k: k.removesuffix("_image").removesuffix("_rgb"))
         self.state_keys = list(spec.state_keys or [k for k in DEFAULT_STATE if k in obs_keys])
         if not self.state_keys:
             raise DataImportError(f"{self.path}: {self.demos[0]}/obs has none of the default state keys "
