@@ -57,6 +57,7 @@ class BenchSpec:
     shard: str | None = None  # "I/N": run only the I-th of N disjoint shares of the cells (1-based)
     train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
+    device: str = "auto"  # every cell's training and evaluation: auto (a CUDA GPU when present), cpu, cuda, cuda:N
 
     def __post_init__(self):
         from halo_policy.envs import get_spec, task_ids
@@ -159,7 +160,7 @@ def _cells(spec: BenchSpec, keys: list[tuple], prepared: dict) -> list:
                  run_dir=spec.out / "runs" / t / run_label(p) / (f"seed{s}" + ("-spurious" if split == "spurious" else "")),
                  preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
                  questions=prepared[(t, split)].questions, workers=1, progress=False,
-                 train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides, evaluations=evaluations)
+                 train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides, evaluations=evaluations, device=spec.device)
             for split, evaluations, t, p, s in keys]
 
 

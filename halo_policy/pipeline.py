@@ -29,6 +29,7 @@ class JobSpec:
     seed: int = 0
     workers: int = 2
     progress: bool = True
+    device: str = "auto"  # training's and evaluation's: auto (a CUDA GPU when present), cpu, cuda, cuda:N
     train_overrides: dict = field(default_factory=dict)  # TrainConfig fields (tests: tiny runs)
     policy_overrides: dict = field(default_factory=dict)  # PolicyConfig fields
 
@@ -52,7 +53,8 @@ def run_task(spec: JobSpec, task: str, say=print) -> dict[str, Any]:
             task=task, policy=policy, seed=0, data=prepared.data, run_dir=spec.out / "runs" / task / policy,
             preset=spec.preset, train_minutes=spec.train_minutes, eval_episodes=spec.eval_episodes,
             questions=prepared.questions, workers=spec.workers, progress=spec.progress,
-            train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides), say=say)[0]
+            train_overrides=spec.train_overrides, policy_overrides=spec.policy_overrides, device=spec.device),
+            say=say)[0]
         result["policies"][policy] = {k: record[k] for k in (
             "best_val_l1", "train_minutes", "success_rate", "ci95", "decision_accuracy", "mean_latency_ms",
             "memory_failure_rate", "manipulation_failure_rate")}

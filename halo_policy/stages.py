@@ -90,6 +90,7 @@ class Cell:
     train_overrides: dict = field(default_factory=dict)
     policy_overrides: dict = field(default_factory=dict)
     evaluations: dict = field(default_factory=lambda: {"clean": ""})
+    device: str = "auto"  # training's and evaluation's (train.loop.resolve_device)
 
 
 def eval_file(condition: str) -> str:
@@ -136,7 +137,7 @@ def train_and_evaluate(cell: Cell, say=print) -> list[dict[str, Any]]:
                                   resume=ckpt.trainer_state_path(run_dir) is not None, progress=cell.progress,
                                   train_overrides=overrides | {"seed": cell.seed},
                                   policy_overrides=cell.policy_overrides | options,
-                                  vqa=cell.questions if name in VQA_POLICIES else None))
+                                  vqa=cell.questions if name in VQA_POLICIES else None, device=cell.device))
         write_json(run_dir / "train_summary.json", summary)
     return [_evaluated(cell, summary, condition, stress, say) for condition, stress in cell.evaluations.items()]
 
@@ -151,7 +152,7 @@ def _evaluated(cell: Cell, summary: dict, condition: str, stress: str, say) -> d
         say(f"[{cell.task}] evaluate {cell.policy} (seed {cell.seed}, {condition})")
         t0 = time.perf_counter()
         evaluation = evaluate(cell.run_dir, episodes=cell.eval_episodes, workers=cell.workers,
-                              progress=cell.progress, stress=stress)
+                              progress=cell.progress, stress=stress, device=cell.device)
         evaluation["eval_seconds"] = time.perf_counter() - t0
         write_json(path, evaluation)
     return {

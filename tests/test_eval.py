@@ -400,3 +400,17 @@ def test_gripper_closes_of_the_expert_and_their_summary(tmp_path):
         grasp_summary(result, "lid")
     with pytest.raises(ValueError, match="no gripper closes"):
         grasp_summary({"episodes": [{"seed": 0, "success": False, "closes": []}]}, "block")
+
+
+def test_evaluation_device_is_chosen_clearly_and_cuda_gives_the_cpu_episode(real_run, real_result):
+    """`halo eval --device`: cpu by default; cuda refused where there is none; on a GPU the same
+    episodes as on the CPU (the actions may differ in the last float bits, the outcomes not)."""
+    assert real_result["device"] == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device here"):
+            evaluate(real_run, episodes=1, progress=False, max_steps=MAX_STEPS, device="cuda")
+        pytest.skip("no CUDA device: the GPU half of this test runs where one is")
+    gpu = evaluate(real_run, episodes=2, workers=2, progress=False, max_steps=MAX_STEPS, device="cuda")
+    assert gpu["device"].startswith("cuda") and gpu["workers"] == 1
+    for a, b in zip(real_result["episodes"], gpu["episodes"]):
+        assert (a["seed"], a["success"], a["steps"]) == (b["seed"], b["success"], b["steps"])

@@ -107,9 +107,14 @@ def _cmd_encode(args) -> None:
     from halo_policy.data.feature_cache import encode_dataset, format_encode_summary
     from halo_policy.models.vision import build_backbone
 
+    from halo_policy.train.loop import resolve_device
+
     _require_dataset(args.data)
-    summary = encode_dataset(args.data, build_backbone(args.backbone, args.weights), batch_size=args.batch_size,
-                             progress=not args.no_progress)
+    backbone = build_backbone(args.backbone, args.weights)
+    device = resolve_device(args.device)
+    if device.type != "cpu":
+        backbone.to(device)
+    summary = encode_dataset(args.data, backbone, batch_size=args.batch_size, progress=not args.no_progress)
     print(format_encode_summary(summary))
 
 
@@ -185,5 +190,6 @@ def add_commands(sub) -> None:
     e.add_argument("--backbone", default="efficientnet_lite0")
     e.add_argument("--weights", default=None, help="local weights file for timm:/torchvision: backbones")
     e.add_argument("--batch-size", type=int, default=128)
+    e.add_argument("--device", default="auto", help="auto (a CUDA GPU when present), cpu, cuda or cuda:N")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(fn=_cmd_encode)

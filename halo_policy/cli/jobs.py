@@ -6,6 +6,9 @@ from pathlib import Path
 
 from halo_policy.presets import NAMES as PRESETS
 
+DEVICE_HELP = ("training's and evaluation's: auto (a CUDA GPU when present: bf16 training, evaluation in one "
+               "process), cpu, cuda or cuda:N")
+
 
 def _cmd_run(args) -> None:
     """The main job: demonstrations, VQA pairs, HALO and the memoryless control trained and evaluated
@@ -14,7 +17,7 @@ def _cmd_run(args) -> None:
 
     spec = JobSpec(out=Path(args.out), preset=args.preset, tasks=args.task or [], episodes=args.episodes,
                    train_minutes=args.train_minutes, eval_episodes=args.eval_episodes, seed=args.seed,
-                   workers=args.workers, progress=not args.no_progress)
+                   workers=args.workers, progress=not args.no_progress, device=args.device)
     report = run_job(spec)
     print()
     print(format_report(report))
@@ -30,7 +33,7 @@ def _cmd_bench(args) -> None:
                      conditions=args.conditions,
                      episodes=args.episodes, train_minutes=args.train_minutes, eval_episodes=args.eval_episodes,
                      jobs=args.jobs, workers=args.workers, progress=not args.no_progress,
-                     tables_only=args.tables_only, shard=args.shard,
+                     tables_only=args.tables_only, shard=args.shard, device=args.device,
                      train_overrides={"epochs": args.epochs} if args.epochs else {})
     results = run_bench(spec)
     print()
@@ -49,6 +52,7 @@ def add_commands(sub) -> None:
     r.add_argument("--eval-episodes", type=int, default=None, help="per task and policy (quick: 10, paper: 50)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--device", default="auto", help=DEVICE_HELP)
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(fn=_cmd_run)
 
@@ -77,5 +81,6 @@ def add_commands(sub) -> None:
     b.add_argument("--shard", metavar="I/N", default=None,
                    help="run only the I-th of N disjoint shares of the cells (a Slurm array task, a second "
                         "machine on the same --out); then --tables-only writes the whole table")
+    b.add_argument("--device", default="auto", help=DEVICE_HELP)
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(fn=_cmd_bench)

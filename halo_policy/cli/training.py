@@ -65,7 +65,7 @@ def _cmd_eval(args) -> None:
         result = evaluate(args.run, task=args.task, episodes=args.episodes, workers=args.workers, seed=args.seed,
                           video_dir=Path(args.out).with_suffix("") / "videos" if args.video else None,
                           progress=not args.no_progress, weights=args.weights, ensemble=args.ensemble,
-                          stress=args.stress, replan=args.replan)
+                          stress=args.stress, replan=args.replan, device=args.device)
         print(format_eval(result))
         _write_json(args.out, result)
     print(f"written to {args.out}")
@@ -146,6 +146,9 @@ def add_commands(sub) -> None:
     ev.add_argument("--stress", default="", metavar="NAME=VALUE,...",
                     help="drift stressors: action_noise, push_prob, push_speed, obs_noise, lighting "
                          "(docs/conditions.md), e.g. action_noise=0.1,push_prob=0.01")
+    ev.add_argument("--device", default="cpu",
+                    help="cpu (default: the closed loop queries one step at a time), auto, cuda or cuda:N; on a GPU "
+                         "the episodes run in one process")
     ev.add_argument("--video", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(fn=_cmd_eval)

@@ -54,6 +54,7 @@ class EvalSpec:
     ensemble: float | None = None  # chunk ensembling decay (ClosedLoopAgent); None executes the newest chunk
     stress: str = ""  # drift stressors, "name=value,..." (envs/stressors.py); "" for none
     replan: int | None = None  # control steps between queries (ClosedLoopAgent); None: the memory stride
+    device: str = "cpu"  # where the policy and the backbone run: cpu, cuda or cuda:N (train.loop.resolve_device)
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -378,6 +379,9 @@ class EvalContext:
             policy, _ = load_policy(spec.run_dir, weights_file(spec.weights))
         if backbone is None:
             backbone = load_backbone(spec.backbone, spec.backbone_weights)
+        if spec.device != "cpu":
+            policy.to(spec.device)
+            backbone.to(spec.device)
         self.spec = spec
         self.agent = ClosedLoopAgent(policy, backbone, spec.ensemble, spec.replan)
         self.agent.check(spec.image_size)
@@ -462,12 +466,15 @@ def weights_file(which: str) -> str:
 
 def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int = 1, seed: int | None = None,
              video_dir=None, progress: bool = True, max_steps: int | None = None, weights: str = "last",
-             ensemble: float | None = None, stress: str = "", replan: int | None = None) -> dict[str, Any]:
+             ensemble: float | None = None, stress: str = "", replan: int | None = None,
+             device: str = "cpu") -> dict[str, Any]:
     """Evaluate the run's weights (`weights`: "last", the default, or "best" validation l1; in our
     runs the validation l1 stopped improving long before the closed loop did) in closed loop on
     `episodes` seeds `seed + i`; `ensemble` blends overlapping chunks and `replan` queries between
     memory strides (`ClosedLoopAgent`); `stress`
     applies drift stressors ("action_noise=0.1,push_prob=0.01", `halo_policy.envs.stressors`).
+    `device` ("auto", "cpu", "cuda", "cuda:N") places the policy and the backbone; on a GPU the
+    episodes run in this process (one GPU context), whatever `workers` says.
 
     Returns the run's header (task, preset, policy, backbone, "seeds": the half-open range
     [first, last + 1) like config["data"]["train_seeds"], ...), the `summarize` fields
@@ -490,6 +497,9 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     if base < 0:
         raise ValueError(f"seed must be >= 0, got {base}")
 
+    from halo_policy.train.loop import resolve_device
+
+    where = resolve_device(device)
     policy, config, data, run_task = load_run(run_dir, task, weights)
     get_spec(run_task)
     if run_cameras(data) != list(CAMERAS):
@@ -510,7 +520,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     spec = EvalSpec(run_dir=str(run_dir), task=run_task, preset=data["preset"], image_size=int(data["image_size"]),
                     backbone=name, backbone_weights=backbone_weights, max_steps=max_steps,
                     video_dir=None if video_dir is None else str(video_dir), weights=weights, ensemble=ensemble,
-                    stress=stress, replan=replan)
+                    stress=stress, replan=replan, device=str(where))
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
 
@@ -518,6 +528,10 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     # loaded here for both paths: a backbone that is missing or does not fit the policy fails
     # with its own message rather than as a broken worker pool
     backbone = load_backbone(name, backbone_weights)
+    if where.type != "cpu":
+        policy.to(where)
+        backbone.to(where)
+        workers = 1
     agent = ClosedLoopAgent(policy, backbone, ensemble, replan)
     agent.check(spec.image_size)
     warning = untrained_offsets_warning(agent.replan, stride, data.get("frame_every"))
@@ -547,6 +561,7 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
         "stride": stride,
         "max_steps": max_steps,
         "workers": workers,
+        "device": str(where),
         "seeds": [seeds[0], seeds[-1] + 1],
         **summarize(ordered, wall_s=wall),
         "episodes": ordered,

@@ -240,6 +240,8 @@ def train(spec: TrainSpec) -> dict:
 
     # data: the frozen backbone runs once over the stored frames (or not at all when cached)
     backbone = build_backbone(spec.backbone, spec.backbone_weights)
+    if device.type != "cpu":  # frames not yet in the cache are encoded on the GPU too
+        backbone.to(device)
     from halo_policy.data.store import DatasetStore
 
     manifest = DatasetStore(spec.data).read_manifest()
