@@ -19,6 +19,13 @@ def tiny_config(**kw) -> PolicyConfig:
     return PolicyConfig(**(base | kw))
 
 
+def with_time_codes(policy):
+    """The policy with a random time projection, as after training (it starts at zero, where the
+    time codes would be silent and a test of them could not fail)."""
+    torch.nn.init.normal_(policy.time_proj.weight, std=0.1)
+    return policy
+
+
 def random_episode_batch(B=2, F_=9, seed=0):
     g = torch.Generator().manual_seed(seed)
     valid = torch.ones(B, F_, dtype=torch.bool)
@@ -61,7 +68,7 @@ def parallel_readouts(policy, batch):
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(attention=attention, **options)).eval()
+    policy = with_time_codes(HaloPolicy(tiny_config(attention=attention, **options))).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
     with torch.no_grad():
@@ -83,7 +90,7 @@ def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(atten
     stride query left, like a training query at step 8s + offset; the stride queries that follow
     are unchanged."""
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(attention=attention)).eval()
+    policy = with_time_codes(HaloPolicy(tiny_config(attention=attention))).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
     offset = 3
@@ -112,7 +119,7 @@ def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(atten
 
 def test_switched_off_inputs_have_no_effect():
     torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(use_velocity=False, time_codes="none")).eval()
+    policy = with_time_codes(HaloPolicy(tiny_config(use_velocity=False, time_codes="none"))).eval()
     batch = random_episode_batch()
     other = {**batch, K.PROPRIO: batch[K.PROPRIO].clone(), K.QUERY_STEPS: batch[K.QUERY_STEPS] + 40}
     other[K.PROPRIO][..., 3:6] += 5.0  # hand velocity
@@ -379,6 +386,8 @@ def test_relative_time_codes_start_at_a_random_origin_in_training_only():
 
     torch.manual_seed(0)
     policy = HaloPolicy(tiny_config(dropout=0.0))
+    assert not policy.time_proj.weight.any()  # time codes start silent: as noise they would slow learning
+    with_time_codes(policy)
     batch = random_episode_batch()
     origins = policy._origins(4000, "cpu", random=True)
     assert origins.min() >= 0 and origins.max() < TIME_ORIGINS and origins.float().std() > TIME_ORIGINS / 4
