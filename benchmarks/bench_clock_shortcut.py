@@ -3,17 +3,13 @@
     python benchmarks/bench_clock_shortcut.py [--episodes 200] [--preset quick]
         [--out benchmarks/results/clock_shortcut.json]
 
-Every policy's query tokens carry a time code (`PolicyConfig.time_codes`), `no_memory` included.
-Where the scripted expert's decisions come at steps that depend on the hidden count, a policy told
-the episode's own step can read the count off the clock instead of remembering it. Per task, over
-the expert's decisions (every `mark_decision`-style decision point, seeds 40000 on):
-
-- absolute clock (`time_codes="absolute"`, runs before 2026-12-24): the accuracy of the best rule
-  that sees only the decision step (the majority answer per 8-step bin, fitted on the same
-  decisions, so an upper estimate);
-- relative codes (the default): the best rule's accuracy when the code is the step plus an origin
-  drawn uniformly from [0, TIME_ORIGINS), as in training (the Bayes rule on these decisions);
-- the majority answer's share. Near it, the clock tells nothing; near 1, it tells the answer.
+Every policy's query tokens carry the control step (`PolicyConfig.use_time`), `no_memory` included.
+Where the scripted expert's decisions come at steps that depend on the hidden count, a policy can
+read the count off the clock instead of remembering it. Per task, over the expert's decisions
+(every `mark_decision`-style decision point, seeds 40000 on): the accuracy of the best rule that sees
+only the decision step (the majority answer per 8-step bin, fitted on the same decisions, so an
+upper estimate) next to the majority answer's share. Near the majority share, the clock tells
+nothing; near 1, it tells the answer.
 
 - StoreNObjects: at each decision after a store, whether N are stored (press) or not (store another).
 - CollabStore: at the robot's decision, how many blocks the partner stored (1-3).
@@ -30,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from halo_policy.envs import make_env
-from halo_policy.models.config import TIME_ORIGINS
 
 SEED0, BIN = 40000, 8
 
@@ -67,21 +62,6 @@ def clock_accuracy(rows: list[tuple[int, int]]) -> tuple[float, float]:
     return best, majority
 
 
-def relative_clock_accuracy(rows: list[tuple[int, int]], origins: int = TIME_ORIGINS) -> float:
-    """The best rule's accuracy when it sees step + origin, origin uniform in [0, origins): for each
-    code v, the answer most decisions with v - origins < step <= v have."""
-    steps = np.array([s for s, _ in rows])
-    answers = sorted({a for _, a in rows})
-    span = steps.max() + origins
-    counts = []
-    for a in answers:  # per code v, how many decisions with answer a could have given it
-        hits = np.zeros(span + 1)
-        np.add.at(hits, steps[[r[1] == a for r in rows]], 1)
-        cum = np.cumsum(hits)
-        counts.append(cum - np.concatenate([np.zeros(origins), cum[:-origins]]))
-    return float(np.max(counts, axis=0).sum() / (origins * len(rows)))
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=200)
@@ -90,14 +70,12 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results/clock_shortcut.json")
     args = p.parse_args()
     results = {"machine": platform.node(), "preset": args.preset, "episodes": args.episodes, "tasks": {}}
-    print(f"{'task':<20} {'decisions':>9} {'absolute clock':>15} {'relative codes':>15} {'majority':>9}")
+    print(f"{'task':<20} {'decisions':>9} {'clock-only accuracy':>20} {'majority':>9}")
     for task in args.tasks.split(","):
         rows = decisions(task, args.preset, args.episodes)
         acc, majority = clock_accuracy(rows)
-        rel = relative_clock_accuracy(rows)
-        results["tasks"][task] = {"decisions": len(rows), "clock_only_accuracy": acc,
-                                  "relative_codes_accuracy": rel, "majority": majority}
-        print(f"{task:<20} {len(rows):>9} {acc:>15.2f} {rel:>15.2f} {majority:>9.2f}")
+        results["tasks"][task] = {"decisions": len(rows), "clock_only_accuracy": acc, "majority": majority}
+        print(f"{task:<20} {len(rows):>9} {acc:>20.2f} {majority:>9.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))

@@ -59,8 +59,7 @@ def test_policy_loss_falls_and_it_runs_in_closed_loop(name, data, episodes, tmp_
     batch = make_batch(eps, np.random.default_rng(0), cfg.stride, cfg.horizon, 6)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(60):  # fitting one fixed batch: every policy must be able to (its time codes,
-        # relative, are no help in it: with them halo fell to 0.81x in 25 steps, 0.52x in 60)
+    for _ in range(25):  # fitting one fixed batch: every policy must be able to
         loss, _ = model(batch)
         opt.zero_grad()
         loss.backward()

@@ -19,13 +19,6 @@ def tiny_config(**kw) -> PolicyConfig:
     return PolicyConfig(**(base | kw))
 
 
-def with_time_codes(policy):
-    """The policy with a random time projection, as after training (it starts at zero, where the
-    time codes would be silent and a test of them could not fail)."""
-    torch.nn.init.normal_(policy.time_proj.weight, std=0.1)
-    return policy
-
-
 def random_episode_batch(B=2, F_=9, seed=0):
     g = torch.Generator().manual_seed(seed)
     valid = torch.ones(B, F_, dtype=torch.bool)
@@ -62,13 +55,14 @@ def parallel_readouts(policy, batch):
 @pytest.mark.parametrize("attention,options", [
     ("topk", {}), ("full", {}), ("none", {}), ("window", {}), ("strided", {}), ("hierarchical", {}),
     ("gated", {}), ("pooled", {}), ("lstm", {}), ("mamba", {}), ("merged", {}),
-    ("topk", dict(action_entries=False, time_codes="none", use_velocity=False)),
+    ("topk", dict(action_entries=False, use_time=False, use_velocity=False)),
     ("topk", dict(memory_proprio=False)),
     ("topk", dict(keypoints=0, token_positions=False)),
+    *((a, dict(rotary_time=True)) for a in ("topk", "full", "window", "hierarchical", "gated", "pooled", "lstm")),
 ])
 def test_streaming_equals_parallel(attention, options):
     torch.manual_seed(0)
-    policy = with_time_codes(HaloPolicy(tiny_config(attention=attention, **options))).eval()
+    policy = HaloPolicy(tiny_config(attention=attention, **options)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
     with torch.no_grad():
@@ -90,7 +84,7 @@ def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(atten
     stride query left, like a training query at step 8s + offset; the stride queries that follow
     are unchanged."""
     torch.manual_seed(0)
-    policy = with_time_codes(HaloPolicy(tiny_config(attention=attention))).eval()
+    policy = HaloPolicy(tiny_config(attention=attention)).eval()
     policy.set_normalization(torch.zeros(A), torch.ones(A) * 0.5, torch.ones(P) * 0.1, torch.ones(P) * 2)
     batch = random_episode_batch()
     offset = 3
@@ -119,7 +113,7 @@ def test_queries_between_strides_equal_the_parallel_pass_and_write_nothing(atten
 
 def test_switched_off_inputs_have_no_effect():
     torch.manual_seed(0)
-    policy = with_time_codes(HaloPolicy(tiny_config(use_velocity=False, time_codes="none"))).eval()
+    policy = HaloPolicy(tiny_config(use_velocity=False, use_time=False)).eval()
     batch = random_episode_batch()
     other = {**batch, K.PROPRIO: batch[K.PROPRIO].clone(), K.QUERY_STEPS: batch[K.QUERY_STEPS] + 40}
     other[K.PROPRIO][..., 3:6] += 5.0  # hand velocity
@@ -128,6 +122,19 @@ def test_switched_off_inputs_have_no_effect():
         torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, other))
         other[K.PROPRIO][..., 0] += 1.0  # hand position still counts
         assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, other))
+
+
+def test_rotary_time_codes_tell_a_query_the_age_of_entries_but_not_the_clock():
+    torch.manual_seed(0)
+    batch = random_episode_batch()
+    later = {**batch, K.QUERY_STEPS: batch[K.QUERY_STEPS] + 40}  # the same queries asked 40 steps later
+    with torch.no_grad():
+        reactive = HaloPolicy(tiny_config(rotary_time=True, use_memory=False)).eval()
+        torch.testing.assert_close(parallel_readouts(reactive, batch), parallel_readouts(reactive, later))
+        clocked = HaloPolicy(tiny_config(use_memory=False)).eval()  # additive codes: the step shows
+        assert not torch.allclose(parallel_readouts(clocked, batch), parallel_readouts(clocked, later))
+        policy = HaloPolicy(tiny_config(rotary_time=True)).eval()  # with memory: 40 steps older entries
+        assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, later))
 
 
 def test_memory_without_proprio_ignores_past_hand_states_but_not_the_current_one():
@@ -379,37 +386,6 @@ def test_runs_saved_with_a_removed_option_load_where_it_was_off_and_are_refused_
                      ("box_relation", True)):
         with pytest.raises(ValueError, match=f"trained with {name}, an option removed .*docs/experiments/"):
             PolicyConfig.from_saved(off | {name: on})
-
-
-def test_relative_time_codes_start_at_a_random_origin_in_training_only():
-    from halo_policy.models.config import TIME_ORIGINS
-
-    torch.manual_seed(0)
-    policy = HaloPolicy(tiny_config(dropout=0.0))
-    assert not policy.time_proj.weight.any()  # time codes start silent: as noise they would slow learning
-    with_time_codes(policy)
-    batch = random_episode_batch()
-    origins = policy._origins(4000, "cpu", random=True)
-    assert origins.min() >= 0 and origins.max() < TIME_ORIGINS and origins.float().std() > TIME_ORIGINS / 4
-    # training: each pass draws new origins, so the same batch gives other outputs
-    assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(policy, batch))
-    policy.eval()  # evaluation: one fixed origin, the same outputs; "absolute" counts from step 0
-    torch.testing.assert_close(parallel_readouts(policy, batch), parallel_readouts(policy, batch))
-    absolute = HaloPolicy(tiny_config(dropout=0.0, time_codes="absolute"))
-    absolute.load_state_dict(policy.state_dict())
-    absolute.eval()
-    assert not torch.allclose(parallel_readouts(policy, batch), parallel_readouts(absolute, batch))
-    absolute.reset()
-    assert absolute._step == 0 and (policy.reset() or policy._step) == TIME_ORIGINS // 2
-
-
-def test_runs_saved_with_the_time_switch_load_with_their_clock():
-    saved = tiny_config().to_dict()
-    del saved["time_codes"]
-    assert PolicyConfig.from_saved(saved | {"use_time": True}).time_codes == "absolute"
-    assert PolicyConfig.from_saved(saved | {"use_time": False}).time_codes == "none"
-    with pytest.raises(ValueError, match="time_codes must be one of relative, absolute, none"):
-        tiny_config(time_codes="episode")
 
 
 def test_a_run_saved_with_a_field_this_version_lacks_names_it():

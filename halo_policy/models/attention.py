@@ -33,6 +33,23 @@ import torch.nn.functional as F
 from torch import nn
 
 NEG = -1e9  # masked logit; finite so fully masked rows stay NaN-free
+ROTARY_BASE = 10_000.0
+
+
+def rotate(x: torch.Tensor, steps: torch.Tensor | None) -> torch.Tensor:
+    """Rotary time codes (RoFormer's rotation, over control steps): x (B, H, L, dh) rotated by
+    `steps` (B, L) or (L,), so that a query's dot product with a key depends on how far apart their
+    steps are, never on the steps themselves. None leaves x as it is."""
+    if steps is None:
+        return x
+    half = x.shape[-1] // 2
+    inv_freq = ROTARY_BASE ** (-torch.arange(half, device=x.device, dtype=torch.float32) / half)
+    angles = steps.to(torch.float32)[..., None] * inv_freq  # (B, L, half) or (L, half)
+    if angles.dim() == 3:
+        angles = angles[:, None]  # (B, 1, L, half): the same for every head
+    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+    x1, x2 = x[..., :half], x[..., half:]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
 
 _ATTENTION: dict[str, type] = {}
 
@@ -62,6 +79,9 @@ class MemoryAttention(nn.Module):
     """Base: multi-head attention of a step's tokens over memory entries and its own tokens."""
 
     name = ""
+    # whether keys and queries take rotary time codes (`rotate`) when steps are given: not where a
+    # learned query or a scan reads the keys, since there the rotation would tell absolute time
+    rotary = True
 
     def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
         super().__init__()  # `dropout` applies to the output projection: weight dropout was slow on CPU
@@ -77,16 +97,18 @@ class MemoryAttention(nn.Module):
         B, L, D = x.shape
         return x.view(B, L, self.h, self.dh).transpose(1, 2)  # (B, H, L, dh)
 
-    def memory_kv(self, mem: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keys and values of memory entries (B, N, D) -> 2 x (B, H, N, dh); cacheable per entry."""
+    def memory_kv(self, mem: torch.Tensor, steps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of memory entries (B, N, D) -> 2 x (B, H, N, dh); cacheable per entry.
+        `steps` (B, N): the entries' control steps, for rotary time codes."""
         k, v = self.kv(mem).chunk(2, dim=-1)
-        return self.split(k), self.split(v)
+        return rotate(self.split(k), steps if self.rotary else None), self.split(v)
 
-    def forward(self, x, own_mask, mem_k=None, mem_v=None, memory_mask=None):
-        """x: (B, Lq, D) the step tokens; own_mask: (Lq, Lq) bool; mem_k/v: (B, H, N, dh)."""
+    def forward(self, x, own_mask, mem_k=None, mem_v=None, memory_mask=None, steps=None):
+        """x: (B, Lq, D) the step tokens; own_mask: (Lq, Lq) bool; mem_k/v: (B, H, N, dh); `steps`
+        (B, Lq) the tokens' control steps for rotary time codes (None: none)."""
         B, Lq, D = x.shape
-        q = self.split(self.q(x))
-        k_own, v_own = self.memory_kv(x)
+        q = rotate(self.split(self.q(x)), steps if self.rotary else None)
+        k_own, v_own = self.memory_kv(x, steps)
         if mem_k is None or mem_k.shape[2] == 0 or self.name == "none":
             y = self.attend_own(q, k_own, v_own, own_mask)
         else:
@@ -249,6 +271,8 @@ class GatedAttention(MemoryAttention):
 class PooledAttention(MemoryAttention):
     """One learned query per head pools the visible memory; every step token receives that summary
     (beside dense attention over its own tokens)."""
+
+    rotary = False  # its learned query would read absolute time off rotated keys
 
     def __init__(self, d_model: int, n_heads: int, k: int = 8, dropout: float = 0.0):
         super().__init__(d_model, n_heads, k, dropout)

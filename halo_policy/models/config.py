@@ -31,12 +31,6 @@ def check_field_types(config) -> None:
             raise ValueError(f"{name}.{f.name} must be {kind}, got {value!r}")
 
 
-TIME_CODES = ("relative", "absolute", "none")
-# "relative" time codes: the range of a training episode's random clock origin, far longer than any
-# preset's episode (the paper preset's run ~3000 steps), so that only the first and last few percent of
-# origins let the code bound the episode's step
-TIME_ORIGINS = 8192
-
 # where the hand velocity sits in our envs' proprioception (envs/base.py: xyz, velocity xyz, gap, grip)
 PROPRIO_VELOCITY = (3, 4, 5)
 
@@ -65,13 +59,11 @@ class PolicyConfig:
     # inputs that can become shortcuts in imitation (a policy that copies its own recent motion or
     # keys its behaviour on the clock instead of on what it sees); each can be switched off
     use_velocity: bool = True  # hand velocity in the proprioception
-    # time-step codes on entries and query tokens. "relative": each training episode's clock starts at
-    # a random step in [0, TIME_ORIGINS) (closed loop: in the middle), so a code tells how far apart
-    # two moments are but not how long the episode has run: with the episode's own clock a policy
-    # without memory read StoreNObjects' and CollabStore's counts off the step at which it decides
-    # (benchmarks/bench_clock_shortcut.py). "absolute": from step 0 (runs saved before 2026-12-24);
-    # "none": no time codes
-    time_codes: str = "relative"
+    use_time: bool = True  # time-step embeddings on entries and query tokens
+    # an experiment (docs/experiments/2026-12-24-time-codes.md): time enters only as rotary codes in
+    # the attention (models/attention.py `rotate`), so a query knows how long ago an entry was written
+    # but not how long the episode has run; the additive time-step embeddings are off
+    rotary_time: bool = False
     action_entries: bool = True  # one memory entry per stride for the executed actions
     # action dims the data only ever sets to -1 or +1 (a gripper command): the closed loop executes
     # the sign of the prediction, since a regressed value between the two is a half-closed gripper
@@ -128,8 +120,6 @@ class PolicyConfig:
                              "action dims")
         if self.memory_input not in ("images", "objects", "text"):
             raise ValueError(f"PolicyConfig.memory_input must be images, objects or text, got {self.memory_input!r}")
-        if self.time_codes not in TIME_CODES:
-            raise ValueError(f"PolicyConfig.time_codes must be one of {', '.join(TIME_CODES)}, got {self.time_codes!r}")
         if self.d_model % self.n_heads:
             raise ValueError(f"PolicyConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
 
@@ -151,8 +141,6 @@ class PolicyConfig:
         the fields this version does not know (a run saved by another one), or a removed option the
         run was trained with."""
         saved = drop_removed(saved, REMOVED_OPTIONS)
-        if "use_time" in saved:  # the switch before time_codes: its runs counted from step 0
-            saved["time_codes"] = "absolute" if saved.pop("use_time") else "none"
         unknown = sorted(set(saved) - {f.name for f in fields(cls)})
         if unknown:
             raise ValueError(f"the saved policy config has fields this version of halo-policy does not know: "

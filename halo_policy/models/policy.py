@@ -18,7 +18,7 @@ from torch import nn
 
 from halo_policy.models import batch_keys as K
 from halo_policy.models import recurrent  # noqa: F401  (registers the lstm, mamba and merged memories)
-from halo_policy.models.config import PROPRIO_VELOCITY, TIME_ORIGINS, PolicyConfig
+from halo_policy.models.config import PROPRIO_VELOCITY, PolicyConfig
 from halo_policy.models.encoders import AttentionPool, SpatialKeypoints, TextEncoder, time_embedding
 from halo_policy.models.text_head import AnswerVocabulary, TextHead
 from halo_policy.models.transformer import MemoryTransformer
@@ -36,10 +36,6 @@ class HaloPolicy(nn.Module):
         self.action_mlp = nn.Sequential(nn.Linear(c.stride * c.action_dim, d), nn.GELU(), nn.Linear(d, d))
         self.text = TextEncoder(c.text_buckets, c.max_text_tokens, d, c.n_heads)
         self.time_proj = nn.Linear(d, d)
-        # zero at the start: with relative codes a step's own code is noise to what it does, and a
-        # random projection added that noise to every token from the first update
-        nn.init.zeros_(self.time_proj.weight)
-        nn.init.zeros_(self.time_proj.bias)
         self.entry_type = nn.Parameter(torch.randn(C + 1, d) * 0.02)  # each camera, the actions
         self.step_role = nn.Parameter(torch.randn(c.tokens_per_step, d) * 0.02)  # instr, cameras, readout
         self.readout = nn.Parameter(torch.randn(d) * 0.02)
@@ -90,16 +86,11 @@ class HaloPolicy(nn.Module):
     # --- embeddings ------------------------------------------------------------------------------
     def _time(self, steps):
         emb = self.time_proj(time_embedding(steps, self.config.d_model))
-        return emb if self.config.time_codes != "none" else torch.zeros_like(emb)
+        return emb if self.config.use_time and not self.config.rotary_time else torch.zeros_like(emb)
 
-    def _origins(self, batch_size: int, device, random: bool) -> torch.Tensor:
-        """(B, 1) the step each episode's time codes count from (`PolicyConfig.time_codes`): with
-        `random` (training) drawn per episode, else the middle of the range (evaluation, closed loop)."""
-        if self.config.time_codes != "relative":
-            return torch.zeros(batch_size, 1, dtype=torch.long, device=device)
-        if random:
-            return torch.randint(0, TIME_ORIGINS, (batch_size, 1), device=device)
-        return torch.full((batch_size, 1), TIME_ORIGINS // 2, dtype=torch.long, device=device)
+    def _steps(self, steps):
+        """`steps` for the backbone's rotary time codes, or None without them."""
+        return steps if self.config.rotary_time else None
 
     def _camera(self, tokens, which):
         """One camera's tokens (..., n, f) -> its embedding (..., d): pooled content plus keypoints."""
@@ -152,13 +143,13 @@ class HaloPolicy(nn.Module):
         return self.action_head(readout).unflatten(-1, (c.horizon, c.action_dim))
 
     # --- training ----------------------------------------------------------------------------------
-    def _memory(self, batch: dict, origins: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The episodes' memory entries (B, N, d) and their validity (B, N), in time order; their
-        time codes count from `origins` (B, 1)."""
+    def _memory(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The episodes' memory entries (B, N, d), their validity (B, N) and control steps (B, N), in
+        time order."""
         c = self.config
         feats, proprio = batch[K.FEATURES], batch[K.PROPRIO]  # (B, F, C, n, f), (B, F, P)
         B, Fr = proprio.shape[:2]
-        frame_steps = torch.arange(Fr, device=proprio.device) * c.stride + origins
+        frame_steps = (torch.arange(Fr, device=proprio.device) * c.stride).expand(B, Fr)
         if self.entry_mlp is not None:
             if K.MEMORY_INPUT not in batch:
                 raise ValueError(f"policy {c.policy!r} needs its memory input ({K.MEMORY_INPUT!r} in the batch)")
@@ -171,7 +162,8 @@ class HaloPolicy(nn.Module):
             emb = torch.cat([emb, act_emb[:, :, None]], dim=2)
         valid = batch[K.FRAME_VALID] if c.use_memory else torch.zeros_like(batch[K.FRAME_VALID])
         entry_valid = valid[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
-        return emb.flatten(1, 2), entry_valid
+        entry_steps = frame_steps[:, :, None].expand(B, Fr, c.entries_per_stride).flatten(1)
+        return emb.flatten(1, 2), entry_valid, entry_steps
 
     def _retrieval_valid(self, batch: dict) -> torch.Tensor | None:
         """(B, N) the entries the retrieval layers may see: keyframes only for the hand_designed memory."""
@@ -182,19 +174,20 @@ class HaloPolicy(nn.Module):
         keys = batch[K.FRAME_KEY]
         return keys[:, :, None].expand(*keys.shape, self.config.entries_per_stride).flatten(1)
 
-    def _question_steps(self, batch: dict, origins: torch.Tensor) -> torch.Tensor:
+    def _question_steps(self, batch: dict) -> torch.Tensor:
         """Step tokens (B, V, T, d) of the questions: their frame's observation, the question in place
-        of the instruction; time codes from `origins` (B, 1)."""
+        of the instruction."""
         B, V = batch[K.VQA_STEPS].shape
-        vqa_steps = batch[K.VQA_STEPS] + origins
         question = self.text(batch[K.VQA_QUESTION].flatten(0, 1), batch[K.VQA_QUESTION_MASK].flatten(0, 1))
-        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], vqa_steps)
+        obs = self.embed_observations(batch[K.VQA_FEATURES], batch[K.VQA_PROPRIO], batch[K.VQA_STEPS])
         blank = None if self.oracle_proj is None else obs.new_zeros(B, V, self.config.oracle_dim)  # no oracle for questions
         question = question.view(B, V, *question.shape[1:])
         if self.frame_ref_proj is not None and K.VQA_FRAME_REFS in batch:
             refs = batch[K.VQA_FRAME_REFS]
-            question = question + self._frame_refs(torch.where(refs >= 0, refs + origins[..., None], refs))[:, :, None]
-        return self.step_tokens(obs, question, vqa_steps, blank)
+            if self.config.rotary_time:  # how far back the named frames lie, the only time rotary codes know
+                refs = torch.where(refs >= 0, (batch[K.VQA_STEPS][..., None] - refs).clamp_min(0), refs)
+            question = question + self._frame_refs(refs)[:, :, None]
+        return self.step_tokens(obs, question, batch[K.VQA_STEPS], blank)
 
     def _frame_refs(self, refs: torch.Tensor) -> torch.Tensor:
         """refs (..., R) control steps of the frames a question names, -1 for none -> (..., d): each
@@ -207,19 +200,20 @@ class HaloPolicy(nn.Module):
         """Loss il_weight * L_IL + vqa_weight * L_VQA (the VQA term when the batch has questions).
         Action queries and questions share one pass over the memory."""
         c = self.config
-        origins = self._origins(batch[K.PROPRIO].shape[0], batch[K.PROPRIO].device, random=self.training)
-        entries, entry_valid = self._memory(batch, origins)
+        entries, entry_valid, entry_steps = self._memory(batch)
         text_emb = self.text(batch[K.TEXT], batch[K.TEXT_MASK])  # (B, 1, d)
-        q_steps = batch[K.QUERY_STEPS] + origins
+        q_steps = batch[K.QUERY_STEPS]
         q_obs = self.embed_observations(batch[K.QUERY_FEATURES], batch[K.QUERY_PROPRIO], q_steps)  # (B, Q, C, d)
         steps = self.step_tokens(q_obs, text_emb[:, None], q_steps, batch.get(K.QUERY_ORACLE))  # (B, Q, T, d)
         strides = batch[K.QUERY_STRIDES]
         Q = steps.shape[1]
         has_vqa = K.VQA_ANSWER in batch and self.text_head is not None
         if has_vqa:  # questions ride along as extra queries
-            steps = torch.cat([steps, self._question_steps(batch, origins)], dim=1)
+            steps = torch.cat([steps, self._question_steps(batch)], dim=1)
             strides = torch.cat([strides, batch[K.VQA_STRIDES]], dim=1)
-        out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid, self._retrieval_valid(batch))
+            q_steps = torch.cat([q_steps, batch[K.VQA_STEPS]], dim=1)
+        out = self.backbone(entries, steps, c.entries_per_stride, strides, entry_valid, self._retrieval_valid(batch),
+                            self._steps(entry_steps), self._steps(q_steps))
         pred = self.actions_from(out[:, :Q, -1])  # (B, Q, H, A), normalised
         target = self._norm(batch[K.TARGET_ACTIONS], "action")
         mask = batch[K.TARGET_MASK][..., None].float()
@@ -238,10 +232,10 @@ class HaloPolicy(nn.Module):
         """Greedy answers to the batch's questions, as text: (B, V) strings."""
         if self.text_head is None:
             raise ValueError(f"policy {self.config.policy!r} was built without a text head (answer_vocab=0)")
-        origins = self._origins(batch[K.PROPRIO].shape[0], batch[K.PROPRIO].device, random=False)
-        entries, entry_valid = self._memory(batch, origins)
-        out = self.backbone(entries, self._question_steps(batch, origins), self.config.entries_per_stride,
-                            batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch))
+        entries, entry_valid, entry_steps = self._memory(batch)
+        out = self.backbone(entries, self._question_steps(batch), self.config.entries_per_stride,
+                            batch[K.VQA_STRIDES], entry_valid, self._retrieval_valid(batch),
+                            self._steps(entry_steps), self._steps(batch[K.VQA_STEPS]))
         B, V = batch[K.VQA_STEPS].shape
         tokens = self.text_head.greedy(out.flatten(0, 1)).view(B, V, -1)
         vocab = AnswerVocabulary.from_ids(self.answer_ids.tolist())
@@ -253,7 +247,7 @@ class HaloPolicy(nn.Module):
         self.state = None
         self._pending_obs = None  # the last query's observation embeddings, written at the next query
         self._pending_key = None  # and whether it was a keyframe (hand_designed)
-        self._step = int(self._origins(1, "cpu", random=False))  # the next query's time code
+        self._step = 0
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, offset: int = 0) -> torch.Tensor:
@@ -280,18 +274,18 @@ class HaloPolicy(nn.Module):
         keep = None
         if self._pending_key is not None:
             keep = self._pending_key[:, None].expand(B, c.entries_per_stride)
+        prev = torch.full((B, c.entries_per_stride), self._step - c.stride, device=obs[K.PROPRIO].device)
         if self._pending_obs is not None and c.use_memory and not c.action_entries:
-            self.state = self.backbone.append_entries(self.state, self._pending_obs, keep)
+            self.state = self.backbone.append_entries(self.state, self._pending_obs, keep, self._steps(prev))
         elif self._pending_obs is not None and c.use_memory:
             since = obs.get(K.ACTIONS_SINCE)
             if since is None or tuple(since.shape) != (B, c.stride, c.action_dim):
                 raise ValueError(f"obs[{K.ACTIONS_SINCE!r}] must hold the {c.stride} actions executed since the "
                                  f"last query, shape {(B, c.stride, c.action_dim)}; got "
                                  f"{None if since is None else tuple(since.shape)}")
-            prev = torch.full((B,), self._step - c.stride, device=obs[K.PROPRIO].device)
-            act = self.embed_actions(obs[K.ACTIONS_SINCE], prev)
+            act = self.embed_actions(obs[K.ACTIONS_SINCE], prev[:, 0])
             entries = torch.cat([self._pending_obs, act[:, None]], dim=1)  # (B, C+1, d)
-            self.state = self.backbone.append_entries(self.state, entries, keep)
+            self.state = self.backbone.append_entries(self.state, entries, keep, self._steps(prev))
         steps = torch.full((B,), self._step, device=obs[K.PROPRIO].device)
         pred, obs_emb = self._query_chunk(obs, steps)  # obs_emb: this frame's memory entries
         if self.entry_mlp is not None:  # what enters the memory at the next query: this frame's vectors
@@ -311,7 +305,8 @@ class HaloPolicy(nn.Module):
         cams = self._cameras(obs[K.FEATURES])  # (B, C, d)
         obs_emb = cams + self._extra(obs[K.PROPRIO], steps)[:, None]
         text_emb = self.text(obs[K.TEXT], obs[K.TEXT_MASK])
-        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)))
+        out = self.backbone.query(self.state, self.step_tokens(obs_emb, text_emb, steps, obs.get(K.ORACLE)),
+                                  self._steps(steps))
         pred = self.actions_from(out[:, -1]) * self.action_std + self.action_mean
         if c.binary_actions:
             dims = list(c.binary_actions)

@@ -25,6 +25,7 @@ from halo_policy.models.attention import MemoryAttention, register_attention
 
 
 class _ScanMemory(MemoryAttention):
+    rotary = False  # the scan reads the entries in order; rotated values would tell absolute time
     def scan(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, D) entries in time order -> (B, N, D) the state after each."""
         raise NotImplementedError

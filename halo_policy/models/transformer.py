@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from halo_policy.models.attention import build_attention
+from halo_policy.models.attention import build_attention, rotate
 
 
 class MLP(nn.Sequential):
@@ -45,9 +45,10 @@ class LocalLayer(nn.Module):
         B, L, _ = x.shape
         return x.view(B, L, self.h, self.dh).transpose(1, 2)
 
-    def qkv_of(self, x):
+    def qkv_of(self, x, steps=None):
+        """Queries, keys, values (B, H, L, dh) of x (B, L, D); `steps` (B, L): rotary time codes."""
         q, k, v = self.qkv(self.norm1(x)).chunk(3, dim=-1)
-        return self._heads(q), self._heads(k), self._heads(v)
+        return rotate(self._heads(q), steps), rotate(self._heads(k), steps), self._heads(v)
 
     def _attend(self, x, q, k, v, mask):
         B, L, D = x.shape
@@ -56,9 +57,9 @@ class LocalLayer(nn.Module):
         x = x + self.out(y.transpose(1, 2).reshape(B, L, D))
         return x + self.mlp(self.norm2(x))
 
-    def entries(self, x, past_k=None, past_v=None):
+    def entries(self, x, past_k=None, past_v=None, steps=None):
         """New entries x (B, n, D) after `past` cached ones (B, H, P, dh): returns (x, k, v)."""
-        q, k, v = self.qkv_of(x)
+        q, k, v = self.qkv_of(x, steps)
         P = 0 if past_k is None else past_k.shape[2]
         if P:
             k_all, v_all = torch.cat([past_k, k], dim=2), torch.cat([past_v, v], dim=2)
@@ -80,11 +81,11 @@ class RetrievalLayer(nn.Module):
         self.attn = build_attention(attention, d_model=d, n_heads=n_heads, k=k, dropout=dropout)
         self.mlp = MLP(d, 4 * d, dropout)
 
-    def memory_kv(self, entries):
-        return self.attn.memory_kv(self.norm_mem(entries))
+    def memory_kv(self, entries, steps=None):
+        return self.attn.memory_kv(self.norm_mem(entries), steps)
 
-    def forward(self, x, own_mask, mem_k, mem_v, memory_mask):
-        x = x + self.attn(self.norm_q(x), own_mask, mem_k, mem_v, memory_mask)
+    def forward(self, x, own_mask, mem_k, mem_v, memory_mask, steps=None):
+        x = x + self.attn(self.norm_q(x), own_mask, mem_k, mem_v, memory_mask, steps)
         return x + self.mlp(self.norm2(x))
 
 
@@ -116,12 +117,13 @@ class MemoryTransformer(nn.Module):
 
     # --- parallel (training) ---------------------------------------------------------------------
     def forward(self, entries, steps, entries_per_stride: int, query_strides, entry_valid=None,
-                retrieval_valid=None):
+                retrieval_valid=None, entry_steps=None, query_steps=None):
         """entries (B, N, D); steps (B, Q, T, D) the tokens of query strides `query_strides` (B, Q).
 
         A query at stride s sees entries of strides < s, i.e. indices < s * entries_per_stride;
         `retrieval_valid` (B, N) further limits what the retrieval layers see (keyframes).
-        Returns the step tokens after the last layer, (B, Q, T, D).
+        `entry_steps` (B, N) and `query_steps` (B, Q), the control steps of the entries and queries,
+        give rotary time codes (None: none). Returns the step tokens after the last layer, (B, Q, T, D).
         """
         B, Q, T, D = steps.shape
         N = entries.shape[1]
@@ -133,22 +135,23 @@ class MemoryTransformer(nn.Module):
         recent = past & (idx[None, None, :] >= limit - self.window)
         expand = lambda m: m[:, :, None, :].expand(B, Q, T, N).reshape(B, 1, Q * T, N)  # noqa: E731
         x = steps.reshape(B, Q * T, D)
+        token_steps = None if query_steps is None else query_steps[:, :, None].expand(B, Q, T).reshape(B, Q * T)
         for layer in self.local:
-            entries_next, k, v = layer.entries(entries)
-            x = self._local_steps(layer, x, k, v, expand(recent), T)
+            entries_next, k, v = layer.entries(entries, steps=entry_steps)
+            x = self._local_steps(layer, x, k, v, expand(recent), T, token_steps)
             entries = entries_next
         own = torch.block_diag(*[torch.ones(T, T, dtype=torch.bool, device=x.device)] * Q)
         kept = past if retrieval_valid is None else past & retrieval_valid[:, None, :]
         mem_mask = expand(kept)[:, 0]  # (B, Q*T, N)
         for layer in self.retrieval:
-            mk, mv = layer.memory_kv(entries)
-            x = layer(x, own, mk, mv, mem_mask)
+            mk, mv = layer.memory_kv(entries, entry_steps)
+            x = layer(x, own, mk, mv, mem_mask, token_steps)
         return self.norm_out(x).view(B, Q, T, D)
 
     @staticmethod
-    def _local_steps(layer, x, k, v, mask, T):
+    def _local_steps(layer, x, k, v, mask, T, steps=None):
         """Step tokens of Q strides (B, Q*T, D): each sees its recent entries and its own T tokens."""
-        q, k_own, v_own = layer.qkv_of(x)
+        q, k_own, v_own = layer.qkv_of(x, steps)
         B, L, _ = x.shape
         own = torch.block_diag(*[torch.ones(T, T, dtype=torch.bool, device=x.device)] * (L // T))
         full_mask = torch.cat([mask, own.expand(B, 1, L, L)], dim=-1)
@@ -158,23 +161,24 @@ class MemoryTransformer(nn.Module):
     def new_state(self) -> StreamingState:
         return StreamingState()
 
-    def append_entries(self, state: StreamingState, entries: torch.Tensor, keep: torch.Tensor | None = None
-                       ) -> StreamingState:
+    def append_entries(self, state: StreamingState, entries: torch.Tensor, keep: torch.Tensor | None = None,
+                       steps: torch.Tensor | None = None) -> StreamingState:
         """Write new entries (B, n, D) into the memory; `keep` (B, n) bool marks those retrieval may
-        see (default: all). Returns the updated state."""
+        see (default: all); `steps` (B, n) their control steps (rotary time codes). Returns the
+        updated state."""
         x = entries
         lk, lv = [], []
         for i, layer in enumerate(self.local):
             past_k = state.local_k[i] if state.local_k else None
             past_v = state.local_v[i] if state.local_v else None
-            x, k, v = layer.entries(x, past_k, past_v)
+            x, k, v = layer.entries(x, past_k, past_v, steps)
             k_all = k if past_k is None else torch.cat([past_k, k], dim=2)
             v_all = v if past_v is None else torch.cat([past_v, v], dim=2)
             lk.append(k_all[:, :, -self.window:])
             lv.append(v_all[:, :, -self.window:])
         rk, rv = [], []
         for i, layer in enumerate(self.retrieval):
-            k, v = layer.memory_kv(x)
+            k, v = layer.memory_kv(x, steps)
             if state.retrieval_k:
                 k, v = torch.cat([state.retrieval_k[i], k], dim=2), torch.cat([state.retrieval_v[i], v], dim=2)
             rk.append(k)
@@ -187,13 +191,15 @@ class MemoryTransformer(nn.Module):
             keep_all = torch.cat([old, new], dim=1)
         return StreamingState(lk, lv, rk, rv, state.num_entries + entries.shape[1], keep_all)
 
-    def query(self, state: StreamingState, steps: torch.Tensor) -> torch.Tensor:
-        """The tokens (B, T, D) of the current step, given everything written so far -> (B, T, D)."""
+    def query(self, state: StreamingState, steps: torch.Tensor, step: torch.Tensor | None = None) -> torch.Tensor:
+        """The tokens (B, T, D) of the current step, given everything written so far -> (B, T, D);
+        `step` (B,) its control step (rotary time codes)."""
         B, T, D = steps.shape
         x = steps
+        token_steps = None if step is None else step[:, None].expand(B, T)
         own = torch.ones(T, T, dtype=torch.bool, device=x.device)
         for i, layer in enumerate(self.local):
-            q, k_own, v_own = layer.qkv_of(x)
+            q, k_own, v_own = layer.qkv_of(x, token_steps)
             if state.empty:
                 x = layer._attend(x, q, k_own, v_own, own)
             else:
@@ -202,10 +208,10 @@ class MemoryTransformer(nn.Module):
                 x = layer._attend(x, q, k, v, None)  # the cache holds exactly the visible window
         for i, layer in enumerate(self.retrieval):
             if state.empty:
-                x = layer(x, own, None, None, None)
+                x = layer(x, own, None, None, None, token_steps)
             else:
                 n = state.num_entries
                 mask = (torch.ones(1, T, n, dtype=torch.bool, device=x.device) if state.retrieval_keep is None
                         else state.retrieval_keep[:, None, :].expand(B, T, n))
-                x = layer(x, own, state.retrieval_k[i], state.retrieval_v[i], mask)
+                x = layer(x, own, state.retrieval_k[i], state.retrieval_v[i], mask, token_steps)
         return self.norm_out(x)
