@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from halo_policy.models import batch_keys as K
+from halo_policy.models.attention import rotate
 
 KIND = "halo.explain"
 ACTION_NAMES = ("dx", "dy", "dz", "grip")
@@ -62,13 +63,13 @@ class SelectionRecorder:
     def _hook(self, module, args, output) -> None:
         if not self._active:
             return
-        x, own_mask, mem_k, mem_v, memory_mask = args
+        x, own_mask, mem_k, mem_v, memory_mask, steps = (*args, None)[:6]  # steps: rotary time codes
         if mem_k is None or mem_k.shape[2] == 0:
             self.calls[-1].append({"indices": [], "scores": [], "weights": []})
             return
         B, Lq = x.shape[0], x.shape[1]
-        q = module.split(module.q(x))  # (B, H, Lq, dh)
-        k_own, _ = module.memory_kv(x)
+        q = rotate(module.split(module.q(x)), steps if module.rotary else None)  # (B, H, Lq, dh)
+        k_own, _ = module.memory_kv(x, steps)
         visible = memory_mask.expand(B, -1, -1)[:, None]  # (B, 1, Lq, N)
         if module.name == "topk":
             mem = module.logits(q, mem_k).masked_fill(~visible, -1e9)
