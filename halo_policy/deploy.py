@@ -133,7 +133,7 @@ class HaloPolicy:
         import warnings
 
         from halo_policy.eval.runner import (ClosedLoopAgent, backbone_fields, load_backbone, run_cameras,
-                                             untrained_offsets_warning, weights_file)
+                                             to_device, untrained_offsets_warning, weights_file)
         from halo_policy.train.checkpoint import load_policy
 
         config = dataclasses.replace(config or DeployConfig(), **overrides) if overrides else (config or DeployConfig())
@@ -146,12 +146,8 @@ class HaloPolicy:
             raise ValueError(f"{run}/config.json has no data.backbone: cannot rebuild the frozen image encoder")
         name, bb_weights = backbone_fields(data)
         backbone = load_backbone(name, bb_weights)
-        if config.device != "cpu":
-            policy.to(config.device)
-            backbone.to(config.device)
-        cameras = run_cameras(data)
-        camera_keys(cameras, config.cameras)  # a wrong mapping fails before the warm-up
-        agent = ClosedLoopAgent(policy, backbone, config.ensemble, config.replan, cameras)
+        to_device(policy, backbone, config.device)
+        agent = ClosedLoopAgent(policy, backbone, config.ensemble, config.replan, run_cameras(data))
         agent.check(int(data.get("image_size", 64)))  # backbone fits the policy; warms both up
         warning = untrained_offsets_warning(agent.replan, agent.stride, data.get("frame_every"))
         if warning:

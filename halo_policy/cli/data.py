@@ -106,7 +106,6 @@ def _cmd_data_export(args) -> None:
 def _cmd_encode(args) -> None:
     from halo_policy.data.feature_cache import encode_dataset, format_encode_summary
     from halo_policy.models.vision import build_backbone
-
     from halo_policy.train.loop import resolve_device
 
     _require_dataset(args.data)

@@ -115,6 +115,13 @@ def run_cameras(data: dict) -> list[str]:
     return list(data.get("cameras") or CAMERAS)
 
 
+def to_device(policy, backbone, device) -> None:
+    """Move the policy and its frozen backbone to `device` (left where they are on the CPU)."""
+    if str(device) != "cpu":
+        policy.to(device)
+        backbone.to(device)
+
+
 def backbone_fields(data: dict) -> tuple[str, str | None]:
     """(backbone name, weights file or None) from a run's config["data"] (older runs saved the name alone)."""
     bb = data["backbone"]
@@ -379,9 +386,7 @@ class EvalContext:
             policy, _ = load_policy(spec.run_dir, weights_file(spec.weights))
         if backbone is None:
             backbone = load_backbone(spec.backbone, spec.backbone_weights)
-        if spec.device != "cpu":
-            policy.to(spec.device)
-            backbone.to(spec.device)
+        to_device(policy, backbone, spec.device)
         self.spec = spec
         self.agent = ClosedLoopAgent(policy, backbone, spec.ensemble, spec.replan)
         self.agent.check(spec.image_size)
@@ -528,9 +533,8 @@ def evaluate(run_dir, task: str | None = None, episodes: int = 50, workers: int 
     # loaded here for both paths: a backbone that is missing or does not fit the policy fails
     # with its own message rather than as a broken worker pool
     backbone = load_backbone(name, backbone_weights)
-    if where.type != "cpu":
-        policy.to(where)
-        backbone.to(where)
+    to_device(policy, backbone, where)
+    if where.type != "cpu":  # one GPU context: the episodes run in this process
         workers = 1
     agent = ClosedLoopAgent(policy, backbone, ensemble, replan)
     agent.check(spec.image_size)

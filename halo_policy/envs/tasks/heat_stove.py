@@ -109,11 +109,9 @@ class HeatStove(Task):
     def heat_steps(self) -> int:
         return self.hidden["duration_minutes"] * self.config.minute_steps
 
-    def light_on(self) -> bool:
-        return self.env.step_count >= self.start_step and self.hidden["on_step"] is None
-
     def after_step(self, step: int) -> None:
-        self.env.set_rgba("start_light", LIGHT_ON if self.light_on() else LIGHT_OFF)
+        if step == self.start_step and self.hidden["on_step"] is None:  # dark again at the on press
+            self.env.set_rgba("start_light", LIGHT_ON)
         q = float(self.env.data.joint("button_joint").qpos[0])
         if self.is_down:
             self.is_down = q < RELEASED_Q
