@@ -129,11 +129,11 @@ PROFILES: dict[str, TaskProfile] = {
     ),
     "HeatStove-v1": TaskProfile(
         offline_draws=2200,  # short episodes: most draws repeat a question, more are needed for 20k
-        description=("The robot presses the button to turn the stove on, lets it heat for T minutes (T is in "
-                     "the instruction) and presses the button again to turn it off. The burner does not "
+        description=("The robot presses the yellow button to turn the stove on, lets it heat for T minutes (T "
+                     "is in the instruction) and presses the blue button to turn it off. The burner does not "
                      "show how long it has been on, so the robot must remember when it turned it on."),
         events={"stove_on": "the stove turn on", "stove_off": "the stove turn off"},
-        counted={"times had the robot pressed the button": ("stove_on", "stove_off")},
+        counted={"times had the robot turned the stove on or off": ("stove_on", "stove_off")},
         phases=(Phase("stove_on", "stove_off", "was the stove on"),),
         elapsed={"stove_on": "the stove was turned on"},  # the timer the task is about
     ),

@@ -13,14 +13,20 @@ from halo_policy.envs.registry import register_task
 from halo_policy.envs.tasks.common import check_positive, check_probability, check_ranges
 
 OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
-BUTTON_RGBA = (0.95, 0.85, 0.2, 1)
+# two buttons, one to turn the stove on and one to turn it off. With one button for both, the hand
+# pressed down on it with the burner red looked the same right after the on press (go back up) and
+# during the slow off press (keep pushing): the trained oracle stayed down on the button after the
+# on press and held it down for the rest of the episode in 17 of 25 episodes, so it could never
+# press again (docs/experiments/2026-12-24-heatstove-two-buttons.md)
+ON_BUTTON_RGBA, OFF_BUTTON_RGBA = (0.95, 0.85, 0.2, 1), (0.2, 0.45, 0.95, 1)
 # the start light at the back of the table: lit when the start delay ends, dark again once the stove
 # is on. The policy starts on a signal it sees; before it, deciding when to stop waiting was a guess
 # in time that imitation could not learn (halo missed the on press in 29 of 50 episodes)
 LIGHT_XY, LIGHT_RADIUS = (0.0, 0.22), 0.03
 LIGHT_OFF, LIGHT_ON = (0.3, 0.3, 0.32, 1), (0.1, 0.9, 0.25, 1)
 BURNER_RADIUS = 0.07
-BURNER_X, BURNER_Y, BUTTON_X, BUTTON_Y = 0.14, 0.06, 0.16, -0.08  # mirrored per episode
+# mirrored per episode; the buttons 12 cm apart, so that a hand 3 cm off presses the right one
+BURNER_X, BURNER_Y, BUTTON_X, ON_BUTTON_Y, OFF_BUTTON_Y = 0.14, 0.06, 0.16, -0.01, -0.13
 PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
@@ -72,22 +78,23 @@ class HeatStove(Task):
 
     def build(self, scene: sc.Scene) -> None:
         scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
-        scene.add_button("button", (0.14, -0.06, 0), BUTTON_RGBA)
+        scene.add_button("on_button", (0.14, -0.01, 0), ON_BUTTON_RGBA)
+        scene.add_button("off_button", (0.14, -0.13, 0), OFF_BUTTON_RGBA)
         scene.add_pad("start_light", (*LIGHT_XY, 0), LIGHT_RADIUS, LIGHT_OFF)
 
     def annotated_objects(self) -> list[str]:
-        return ["burner", "button"]
+        return ["burner", "on_button", "off_button"]
 
     def initialize_episode(self, rng: np.random.Generator) -> None:
         env, c = self.env, self.config
-        # burner left and button right, or mirrored; fixed places otherwise. Placed anywhere in a
+        # burner left and buttons right, or mirrored; fixed places otherwise. Placed anywhere in a
         # 12 x 16 cm area, the button was where the trained oracle failed: it started on the light
         # but pushed 3-7 cm beside the button (15 of 50 episodes never turned the stove on)
         side = 1 if rng.random() < 0.5 else -1
-        burner = (-side * BURNER_X, BURNER_Y, 0)
-        button = (side * BUTTON_X, BUTTON_Y, 0)
-        env.model.body_pos[env.model.body("burner").id] = burner  # the fixed layout, not a moved object
-        env.model.body_pos[env.model.body("button_base").id] = button
+        # the fixed layout, not moved objects
+        env.model.body_pos[env.model.body("burner").id] = (-side * BURNER_X, BURNER_Y, 0)
+        env.model.body_pos[env.model.body("on_button_base").id] = (side * BUTTON_X, ON_BUTTON_Y, 0)
+        env.model.body_pos[env.model.body("off_button_base").id] = (side * BUTTON_X, OFF_BUTTON_Y, 0)
         env.set_rgba("burner", OFF_RGBA)
         T = int(c.durations[int(rng.integers(len(c.durations)))])
         self.hidden = {"duration_minutes": T, "on_step": None}
@@ -96,14 +103,15 @@ class HeatStove(Task):
         if c.spurious:
             self.hidden["early_start"] = early
         env.set_rgba("start_light", LIGHT_OFF)
-        self.is_on, self.is_down, self.off_step = False, False, None
+        self.is_on, self.off_step = False, None
+        self.is_down = {"on_button": False, "off_button": False}
 
     def instruction(self) -> str:
         return f"turn on the stove, heat it for {self.hidden['duration_minutes']} minutes, then turn it off"
 
-    def hover_pos(self) -> np.ndarray:
-        """The palm's waiting place above the button's cap (its unloaded height)."""
-        return self.env.body_pos("button_base") + (0, 0, sc.BUTTON_CAP_Z + HOVER_DZ)
+    def hover_pos(self, button: str) -> np.ndarray:
+        """The palm's waiting place above a button's cap (its unloaded height)."""
+        return self.env.body_pos(f"{button}_base") + (0, 0, sc.BUTTON_CAP_Z + HOVER_DZ)
 
     @property
     def heat_steps(self) -> int:
@@ -112,23 +120,26 @@ class HeatStove(Task):
     def after_step(self, step: int) -> None:
         if step == self.start_step and self.hidden["on_step"] is None:  # dark again at the on press
             self.env.set_rgba("start_light", LIGHT_ON)
-        q = float(self.env.data.joint("button_joint").qpos[0])
-        if self.is_down:
-            self.is_down = q < RELEASED_Q
-            return
-        if q >= PRESSED_Q or self.off_step is not None:
-            return
-        self.is_down = True  # a press edge toggles the stove
-        if not self.is_on:
+        if self.pressed("on_button") and not self.is_on and self.off_step is None:
             self.is_on, self.hidden["on_step"] = True, step
             self.env.set_rgba("burner", ON_RGBA)
             self.env.set_rgba("start_light", LIGHT_OFF)
             self.event("stove_on")
-        else:
+        if self.pressed("off_button") and self.is_on:
             self.is_on, self.off_step = False, step
             self.env.set_rgba("burner", OFF_RGBA)
             self.event("stove_off")
             self.failed = not self.decision_correct()  # turning it off is final
+
+    def pressed(self, button: str) -> bool:
+        """Whether `button` went down in this step (a press edge: it must come back up before it
+        presses again)."""
+        q = float(self.env.data.joint(f"{button}_joint").qpos[0])
+        if self.is_down[button]:
+            self.is_down[button] = q < RELEASED_Q
+            return False
+        self.is_down[button] = q < PRESSED_Q
+        return self.is_down[button]
 
     def heated_steps(self) -> int | None:
         return None if self.off_step is None else self.off_step - self.hidden["on_step"]
@@ -167,7 +178,7 @@ class HeatStove(Task):
         # just-pressed button); afterwards a red burner says that it is on, not since when
         on = self.hidden["on_step"]
         fresh = on is not None and self.off_step is None and self.env.step_count - on < CUE_STEPS
-        return bool(fresh and (pixels["burner"].sum() + pixels["button"].sum()) > 0)
+        return bool(fresh and (pixels["burner"].sum() + pixels["on_button"].sum()) > 0)
 
     def guess_hidden(self, rng: np.random.Generator) -> dict:
         # a policy without memory knows T (the instruction) and the clock, not when the stove went on
@@ -185,20 +196,20 @@ class HeatStoveExpert(ScriptedExpert):
         yield from self.hold(2)
         yield from self.wander(task.start_step - self.env.step_count)  # until the start light comes on
         while not task.is_on:  # the on press (again, in the rare case it did not register)
-            yield from self.push()
+            yield from self.push("on_button")
         if not self.reactive:
             self.belief = dict(task.hidden)  # perfect memory: it saw when the stove went on
-        # heating: the hand waits still over the button, so that nothing in view tells for how long
-        # the stove has been on, and the off press starts from where the on press did. (It wandered
-        # before: the v1 oracle reached the button on time but from wherever it was, still moving,
-        # and pushed short; 49 of 50 episodes never turned the stove off)
-        yield from self.push(at=self.belief["on_step"] + task.heat_steps)
+        # heating: the hand waits still over the off button, so that nothing in view tells for how
+        # long the stove has been on, and the off press starts from one place. (It wandered before:
+        # the v1 oracle reached the button on time but from wherever it was, still moving, and pushed
+        # short; 49 of 50 episodes never turned the stove off)
+        yield from self.push("off_button", at=self.belief["on_step"] + task.heat_steps)
         yield from self.hold(3)
 
-    def push(self, at: int | None = None):
-        """Press the button down with closed fingers from just above it, landing at step `at` if given
+    def push(self, button: str, at: int | None = None):
+        """Press `button` down with closed fingers from just above it, landing at step `at` if given
         (waiting still over it until then)."""
-        hover = self.task.hover_pos()
+        hover = self.task.hover_pos(button)
         hover[:2] = self.aimed(*hover[:2])
         yield from self.set_grip(CLOSED, 1)
         yield from self.move_to(hover + (0, 0, 0.03), tol=0.01, speed=max(self.style.speed, 0.8))
