@@ -139,8 +139,9 @@ PROFILES: dict[str, TaskProfile] = {
     ),
     "CollabStore-v1": TaskProfile(
         offline_draws=1100,
-        description=("A partner gripper drops one to three purple blocks into a bin that hides them (a hole "
-                     "in the table over a chute) and leaves. The "
+        description=("A partner gripper makes three trips to a bin that hides what falls in (a hole in the "
+                     "table over a chute); on one to three of them it carries a purple block and drops it "
+                     "in, on the others its fingers are empty. Then it leaves. The "
                      "robot must add purple blocks from its own pile until the bin holds the total in the "
                      "instruction, then add the green block. It must remember how many the partner stored. Blocks of one kind are "
                      "numbered from left to right as the agent-view camera first sees them."),

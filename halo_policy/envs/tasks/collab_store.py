@@ -90,8 +90,16 @@ class CollabStore(Task):
         self.bin_xy = np.asarray(BIN_XY)
         P = int(rng.integers(1, c.total + 1))
         self.hidden = {"partner_blocks": P, "total": c.total}
+        # the partner makes `total` trips to the bin, the same way every episode; P of them (drawn)
+        # carry a purple block from its supply, the others come with empty fingers. It leaves at a
+        # step that does not tell P: when it made P trips, a rule reading only the robot's decision
+        # step told P in 1.00 of the expert's decisions (benchmarks/bench_clock_shortcut.py)
+        self.carried = sorted(int(i) for i in rng.choice(c.total, P, replace=False))
         for i in range(c.total):
-            env.set_free_body(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF))
+            if i in self.carried:
+                env.set_free_body(f"pblock{i}", (SUPPLY_X, SUPPLY_Y[i], sc.CUBE_HALF))
+            else:
+                env.park(f"pblock{i}", slot=MAX_PILE + i)
         n = int(rng.integers(c.pile_size[0], c.pile_size[1] + 1))
         cells = list(range(n + 1))
         if c.spurious:  # the green block (last) goes to cell P - 1, or away from it
@@ -113,7 +121,7 @@ class CollabStore(Task):
             d.qpos[env.model.joint(f"partner_finger_{s}").qposadr[0]] = -sc.FINGER_OPEN
         self.p_set, self.p_grip = PARK.copy(), -1.0
         self._drive_partner()
-        self.partner = self.partner_script(rng, P)
+        self.partner = self.partner_script(rng)
         self.partner_done, self.stored = False, set()
 
     def instruction(self) -> str:
@@ -142,15 +150,16 @@ class CollabStore(Task):
         for _ in range(steps):
             yield
 
-    def partner_script(self, rng, count: int):
+    def partner_script(self, rng):
         c = self.config
         speed = rng.uniform(1.0, 1.3)
         yield from self._grip(-1.0, int(rng.integers(c.partner_delay[0], c.partner_delay[1] + 1)))
-        for i in range(count):
-            x, y, _ = self.env.body_pos(f"pblock{i}")
+        for i in range(c.total):  # to each supply place, whether a block lies there or not
+            x, y = SUPPLY_X, SUPPLY_Y[i]
             yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
             yield from self._goto((x, y, sc.PALM_MIN_Z), speed * 0.8)
-            yield from self._grip(1.0, 5)
+            # an empty trip keeps its fingers open for as long (closed on nothing, they jammed shut)
+            yield from self._grip(1.0 if i in self.carried else -1.0, 5)
             yield from self._goto((x, y, PARTNER_LIFT_Z), speed, tol=0.02)
             bx, by = self.bin_xy + rng.uniform(-0.01, 0.01, 2)
             yield from self._goto((bx, by, PARTNER_LIFT_Z), speed, tol=0.006)
