@@ -25,8 +25,11 @@ ON_BUTTON_RGBA, OFF_BUTTON_RGBA = (0.95, 0.85, 0.2, 1), (0.2, 0.45, 0.95, 1)
 LIGHT_XY, LIGHT_RADIUS = (0.0, 0.22), 0.03
 LIGHT_OFF, LIGHT_ON = (0.3, 0.3, 0.32, 1), (0.1, 0.9, 0.25, 1)
 BURNER_RADIUS = 0.07
-# mirrored per episode; the buttons 12 cm apart, so that a hand 3 cm off presses the right one
-BURNER_X, BURNER_Y, BUTTON_X, ON_BUTTON_Y, OFF_BUTTON_Y = 0.14, 0.06, 0.16, -0.01, -0.13
+# mirrored per episode; the buttons 13 cm apart. Their caps are 11 cm wide: with 6 cm caps the trained
+# oracle waited 3-6 cm off the off button's centre and pushed beside it; the expert now presses them
+# with its aim 6 cm off in x (4 cm with 6 cm caps; docs/experiments/2026-12-24-heatstove-two-buttons.md)
+BURNER_X, BURNER_Y, BUTTON_X, ON_BUTTON_Y, OFF_BUTTON_Y = 0.14, 0.06, 0.16, 0.0, -0.13
+BUTTON_HALF = 0.055
 PRESSED_Q, RELEASED_Q = sc.BUTTON_PRESSED_Q, -0.0065  # button joint: pressed below, released above
 CUE_STEPS = 10  # the turning-on moment: 1 s from the on press, while the hand comes back up
 HOVER_DZ, PUSH_DZ = 0.12, 0.085  # palm above the button cap's body: waiting, pushed fully down
@@ -78,8 +81,8 @@ class HeatStove(Task):
 
     def build(self, scene: sc.Scene) -> None:
         scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
-        scene.add_button("on_button", (0.14, -0.01, 0), ON_BUTTON_RGBA)
-        scene.add_button("off_button", (0.14, -0.13, 0), OFF_BUTTON_RGBA)
+        scene.add_button("on_button", (BUTTON_X, ON_BUTTON_Y, 0), ON_BUTTON_RGBA, half=BUTTON_HALF)
+        scene.add_button("off_button", (BUTTON_X, OFF_BUTTON_Y, 0), OFF_BUTTON_RGBA, half=BUTTON_HALF)
         scene.add_pad("start_light", (*LIGHT_XY, 0), LIGHT_RADIUS, LIGHT_OFF)
 
     def annotated_objects(self) -> list[str]:
