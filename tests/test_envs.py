@@ -311,20 +311,20 @@ def test_return_to_container_counts_a_block_carried_low_as_picked(monkeypatch):
     env.close()
 
 
-def test_heat_stove_start_light_is_lit_from_the_end_of_the_delay_until_the_stove_goes_on():
-    from halo_policy.envs.tasks.heat_stove import LIGHT_ON
+def test_heat_stove_on_button_is_lit_from_the_end_of_the_delay_until_the_stove_goes_on():
+    from halo_policy.envs.tasks.heat_stove import ON_BUTTON_LIT
 
     env = make_env("HeatStove-v1", "quick", render_every=10**9)
     for seed in (0, 1):
         env.reset(seed=seed)
         task, expert = env.task, env.task.make_expert(np.random.default_rng(seed))
-        light = env.model.geom("start_light").id
+        light = env.model.geom("on_button").id
         lit, pushing_from = [], None
         while task.off_step is None and env.step_count < 400:
             if pushing_from is None and expert.grip > 0:  # the expert closes its fingers to push
                 pushing_from = env.step_count
             env.step(expert.act())
-            if np.allclose(env.model.geom_rgba[light], LIGHT_ON):
+            if np.allclose(env.model.geom_rgba[light], ON_BUTTON_LIT):
                 lit.append(env.step_count)
         on = task.hidden["on_step"]
         assert lit == list(range(task.start_step, on)), (seed, task.start_step, on, lit[:3], lit[-3:])

@@ -18,12 +18,13 @@ OFF_RGBA, ON_RGBA = (0.18, 0.18, 0.2, 1), (0.9, 0.12, 0.05, 1)
 # during the slow off press (keep pushing): the trained oracle stayed down on the button after the
 # on press and held it down for the rest of the episode in 17 of 25 episodes, so it could never
 # press again (docs/experiments/2026-12-24-heatstove-two-buttons.md)
-ON_BUTTON_RGBA, OFF_BUTTON_RGBA = (0.95, 0.85, 0.2, 1), (0.2, 0.45, 0.95, 1)
-# the start light at the back of the table: lit when the start delay ends, dark again once the stove
-# is on. The policy starts on a signal it sees; before it, deciding when to stop waiting was a guess
-# in time that imitation could not learn (halo missed the on press in 29 of 50 episodes)
-LIGHT_XY, LIGHT_RADIUS = (0.0, 0.22), 0.03
-LIGHT_OFF, LIGHT_ON = (0.3, 0.3, 0.32, 1), (0.1, 0.9, 0.25, 1)
+OFF_BUTTON_RGBA = (0.2, 0.45, 0.95, 1)
+# the on button is the start light: dull until the start delay ends, lit green then, dull again once
+# the stove is on. The policy starts on a signal it sees; before it, deciding when to stop waiting was
+# a guess in time that imitation could not learn (halo missed the on press in 29 of 50 episodes). A
+# 6 cm lamp at the back of the table was 2 pixels in the agent view, hidden by the arm at times, and
+# the trained oracle pressed 20-130 steps after it came on (the expert: 18)
+ON_BUTTON_DARK, ON_BUTTON_LIT = (0.55, 0.5, 0.3, 1), (0.1, 0.9, 0.25, 1)
 BURNER_RADIUS = 0.07
 # mirrored per episode; the buttons 13 cm apart. Their caps are 11 cm wide: with 6 cm caps the trained
 # oracle waited 3-6 cm off the off button's centre and pushed beside it; the expert now presses them
@@ -45,7 +46,7 @@ class HeatStoveConfig:
     # control steps per 'minute' (600 = real minutes at 10 Hz); at 24 the shortest heating (4 minutes)
     # outlasts the local layers' window (64 control steps), so when the stove went on is remembered
     minute_steps: int = 24
-    # steps the robot wanders before the start light comes on: wide, so that guessing the on step
+    # steps the robot wanders before the on button lights up: wide, so that guessing the on step
     # stays near chance (~0.15: a window of 25 steps in a spread of 160)
     start_delay: tuple[int, int] = (10, 170)
     # the heating may be off by this many steps: a window of 25, three query strides (8). At +-8 the
@@ -81,9 +82,8 @@ class HeatStove(Task):
 
     def build(self, scene: sc.Scene) -> None:
         scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
-        scene.add_button("on_button", (BUTTON_X, ON_BUTTON_Y, 0), ON_BUTTON_RGBA, half=BUTTON_HALF)
+        scene.add_button("on_button", (BUTTON_X, ON_BUTTON_Y, 0), ON_BUTTON_DARK, half=BUTTON_HALF)
         scene.add_button("off_button", (BUTTON_X, OFF_BUTTON_Y, 0), OFF_BUTTON_RGBA, half=BUTTON_HALF)
-        scene.add_pad("start_light", (*LIGHT_XY, 0), LIGHT_RADIUS, LIGHT_OFF)
 
     def annotated_objects(self) -> list[str]:
         return ["burner", "on_button", "off_button"]
@@ -105,12 +105,16 @@ class HeatStove(Task):
         self.start_step = 2 + (c.start_delay[0] if early else int(rng.integers(c.start_delay[0], c.start_delay[1] + 1)))
         if c.spurious:
             self.hidden["early_start"] = early
-        env.set_rgba("start_light", LIGHT_OFF)
+        self.light(False)
         self.is_on, self.off_step = False, None
         self.is_down = {"on_button": False, "off_button": False}
 
     def instruction(self) -> str:
         return f"turn on the stove, heat it for {self.hidden['duration_minutes']} minutes, then turn it off"
+
+    def light(self, lit: bool) -> None:
+        """Light the on button's cap (not its housing), or make it dull again."""
+        self.env.model.geom_rgba[self.env.model.geom("on_button").id] = ON_BUTTON_LIT if lit else ON_BUTTON_DARK
 
     def hover_pos(self, button: str) -> np.ndarray:
         """The palm's waiting place above a button's cap (its unloaded height)."""
@@ -122,11 +126,11 @@ class HeatStove(Task):
 
     def after_step(self, step: int) -> None:
         if step == self.start_step and self.hidden["on_step"] is None:  # dark again at the on press
-            self.env.set_rgba("start_light", LIGHT_ON)
+            self.light(True)
         if self.pressed("on_button") and not self.is_on and self.off_step is None:
             self.is_on, self.hidden["on_step"] = True, step
             self.env.set_rgba("burner", ON_RGBA)
-            self.env.set_rgba("start_light", LIGHT_OFF)
+            self.light(False)
             self.event("stove_on")
         if self.pressed("off_button") and self.is_on:
             self.is_on, self.off_step = False, step
@@ -197,7 +201,7 @@ class HeatStoveExpert(ScriptedExpert):
     def script(self):
         task = self.task
         yield from self.hold(2)
-        yield from self.wander(task.start_step - self.env.step_count)  # until the start light comes on
+        yield from self.wander(task.start_step - self.env.step_count)  # until the on button lights up
         while not task.is_on:  # the on press (again, in the rare case it did not register)
             yield from self.push("on_button")
         if not self.reactive:
