@@ -330,3 +330,25 @@ def test_heat_stove_on_button_is_lit_from_the_end_of_the_delay_until_the_stove_g
         assert lit == list(range(task.start_step, on)), (seed, task.start_step, on, lit[:3], lit[-3:])
         assert pushing_from >= task.start_step  # the expert starts on the light, not before it
     env.close()
+
+
+def test_heat_stove_a_push_beside_the_off_button_on_time_is_a_missed_press_and_no_push_a_wrong_time():
+    env = make_env("HeatStove-v1", "quick", render_every=10**9)
+    for beside in (True, False):
+        env.reset(seed=3)
+        task, expert = env.task, env.task.make_expert(np.random.default_rng(3))
+        done = False
+        while not done and not expert.done:
+            if task.is_on and beside:
+                expert.aim_off(0.09, 0.0)  # the off push lands 9 cm off in x: beside the 11 cm cap
+            action = expert.act() if (beside or not task.is_on) else np.array([0, 0, 0, 1], np.float32)
+            _, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        while not done:  # run the episode out, holding still
+            _, _, terminated, truncated, _ = env.step(np.array([0, 0, 0, 1], np.float32))
+            done = terminated or truncated
+        assert env.step_count - task.hidden["on_step"] > task.heat_steps + task.config.tolerance
+        assert task.pushed_on_time == beside
+        assert task.off_step is None and not task.success()
+        assert task.failure()["kind"] == ("manipulation" if beside else "memory"), (beside, task.failure())
+    env.close()

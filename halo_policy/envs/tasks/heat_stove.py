@@ -107,6 +107,7 @@ class HeatStove(Task):
             self.hidden["early_start"] = early
         self.light(False)
         self.is_on, self.off_step = False, None
+        self.pushed_on_time = False  # the hand pushed down at the off button within the window
         self.is_down = {"on_button": False, "off_button": False}
 
     def instruction(self) -> str:
@@ -127,6 +128,8 @@ class HeatStove(Task):
     def after_step(self, step: int) -> None:
         if step == self.start_step and self.hidden["on_step"] is None:  # dark again at the on press
             self.light(True)
+        if self.is_on and not self.pushed_on_time:
+            self.pushed_on_time = self.pushing_on_time(step)
         if self.pressed("on_button") and not self.is_on and self.off_step is None:
             self.is_on, self.hidden["on_step"] = True, step
             self.env.set_rgba("burner", ON_RGBA)
@@ -176,9 +179,22 @@ class HeatStove(Task):
         on = self.events_before("stove_on", 10**9)  # on within the press time of the shortest delay
         return bool(on) and on[0] <= self.config.start_delay[0] + EARLY_ON_SLACK
 
+    def pushing_on_time(self, step: int) -> bool:
+        """Whether the hand is pushing down at the off button (its palm 2 cm or more below the waiting
+        height, over the cap or beside it by up to 4 cm) within the success window, counted from the
+        off push's start."""
+        tol, target = self.config.tolerance, self.hidden["on_step"] + self.heat_steps
+        if not target - tol - OFF_PUSH_LEAD <= step <= target + tol:
+            return False
+        d = self.env.hand_pos() - self.hover_pos("off_button")
+        return bool(d[2] < -0.02 and max(abs(d[0]), abs(d[1])) < BUTTON_HALF + 0.04)
+
     def memory_failure_pending(self) -> bool:
-        on = self.hidden["on_step"]  # still on when the heating should long be over
-        return on is not None and self.env.step_count - on > self.heat_steps + self.config.tolerance
+        # still on when the heating should long be over, and no push at the off button in time: a push
+        # on time that did not press the button is a missed press (manipulation), not a wrong time
+        on = self.hidden["on_step"]
+        late = on is not None and self.env.step_count - on > self.heat_steps + self.config.tolerance
+        return late and not self.pushed_on_time
 
     def cue_visible(self, pixels) -> bool:
         # when it went on: seen only in the moment of the on press (the burner turning red under a
