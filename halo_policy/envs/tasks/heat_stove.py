@@ -81,7 +81,7 @@ class HeatStove(Task):
     memory_type = "event-time"
 
     def build(self, scene: sc.Scene) -> None:
-        scene.add_pad("burner", (-0.12, 0.06, 0), BURNER_RADIUS, OFF_RGBA)
+        scene.add_pad("burner", (-BURNER_X, BURNER_Y, 0), BURNER_RADIUS, OFF_RGBA)  # placed per episode
         scene.add_button("on_button", (BUTTON_X, ON_BUTTON_Y, 0), ON_BUTTON_DARK, half=BUTTON_HALF)
         scene.add_button("off_button", (BUTTON_X, OFF_BUTTON_Y, 0), OFF_BUTTON_RGBA, half=BUTTON_HALF)
 
